@@ -1,0 +1,3 @@
+from pgflow_cli.cli import main
+
+main()
