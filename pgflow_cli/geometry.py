@@ -949,11 +949,64 @@ def _local_solid(building, panel: float, base_dir: Path) -> tuple[trimesh.Trimes
     raise GeometryError(f"building {building.name!r}: unknown shape {shape!r}", [building.name])
 
 
-def _world_solid(building, panel_size: float, base_dir: Path) -> tuple[trimesh.Trimesh, bool, float, float]:
+def grown(building, margin_m: float):
+    """The building grown outward by ``margin_m`` metres: the body that guidance steers around.
+
+    Potential-flow paths graze the body they avoid, so guidance solves for
+    buildings grown by a standoff (the drone radius plus a margin) and the
+    drone's centre stays about that far from the real surface.  Primitives
+    grow exactly (sides out, roof up, openings in; the base stays on the
+    ground); a mesh file is offset along its vertex normals in
+    :func:`_local_solid`.  Raises :class:`GeometryError` when an opening closes.
+    """
+    m = float(margin_m)
+    if m == 0.0 or building.shape == "mesh":
+        return building
+    shape, b = building.shape, building
+    if shape == "box":
+        update = {"size": (b.size[0] + 2 * m, b.size[1] + 2 * m, b.size[2] + m)}
+    elif shape == "prism":
+        update = {"radius": b.radius + m / math.cos(math.pi / b.sides), "height": b.height + m}
+    elif shape == "cylinder":
+        update = {"radius": b.radius + m, "height": b.height + m}
+    elif shape == "gate":
+        update = {"width": b.width - 2 * m, "height": b.height - m,
+                  "thickness": b.thickness + 2 * m, "depth": b.depth + 2 * m}
+        opening = (update["width"], update["height"])
+    elif shape == "tunnel":
+        update = {"size": (b.size[0] + 2 * m, b.size[1] + 2 * m, b.size[2] + m),
+                  "opening": (b.opening[0] - 2 * m, b.opening[1] - m)}
+        opening = update["opening"]
+    elif shape == "torus":
+        update = {"minor_radius": b.minor_radius + m}
+        opening = (b.major_radius - update["minor_radius"],)
+    else:
+        raise GeometryError(f"building {b.name!r}: unknown shape {shape!r}", [b.name])
+    if shape in ("gate", "tunnel", "torus") and min(opening) <= 0.0:
+        raise GeometryError(f"building {b.name!r}: its opening closes when grown by the guidance standoff "
+                            f"{m:.3g} m (drone radius plus guidance.standoff_margin): make it wider", [b.name])
+    return b.model_copy(update=update)
+
+
+def _offset_along_normals(mesh: trimesh.Trimesh, margin_m: float) -> trimesh.Trimesh:
+    """A closed mesh pushed outward by ``margin_m`` along its (area-weighted) vertex normals."""
+    grown_mesh = mesh.copy()
+    grown_mesh.vertices = mesh.vertices + margin_m * mesh.vertex_normals
+    lo = grown_mesh.vertices[:, 2].min()
+    if lo < mesh.vertices[:, 2].min():  # the base stays on the ground, as for primitives
+        grown_mesh.vertices[:, 2] = np.maximum(grown_mesh.vertices[:, 2], mesh.vertices[:, 2].min())
+    return grown_mesh
+
+
+def _world_solid(building, panel_size: float, base_dir: Path,
+                 standoff_m: float = 0.0) -> tuple[trimesh.Trimesh, bool, float, float]:
     """(world solid, final?, effective panel, thickness) of one building."""
-    thickness = min_thickness(building, base_dir)
+    building = grown(building, standoff_m)
+    thickness = min_thickness(building, base_dir) + (2.0 * standoff_m if building.shape == "mesh" else 0.0)
     panel = _effective_panel(panel_size, thickness)
     solid, final = _local_solid(building, panel, base_dir)
+    if building.shape == "mesh" and standoff_m > 0.0:
+        solid = _offset_along_normals(solid, standoff_m)
     solid.apply_transform(_pose(building))
     return solid, final, panel, thickness
 
@@ -1031,18 +1084,20 @@ def _touching(a: trimesh.Trimesh, b: trimesh.Trimesh) -> bool:
 
 
 @functools.lru_cache(maxsize=16)
-def scene_meshes(scenario: "Scenario") -> tuple[BuildingMesh, ...]:
+def scene_meshes(scenario: "Scenario", standoff_m: float = 0.0) -> tuple[BuildingMesh, ...]:
     """Every building of the scenario meshed in world ENU; touching buildings fused into one solid.
 
     Groups of buildings that overlap, touch or come closer than
     ``TOUCH_TOLERANCE_M`` are united by a boolean union; a group that does not
     fuse into one solid raises :class:`GeometryError` naming its buildings.
     Results are in scenario order (a group at its first building) and cached
-    per scenario: treat the meshes as read-only.
+    per scenario: treat the meshes as read-only.  With ``standoff_m`` > 0 the
+    buildings are first :func:`grown` by it (the bodies guidance solves for);
+    grown buildings that come to touch are fused like touching buildings.
     """
     buildings = scenario.buildings
     panel_size = scenario.guidance.panel_size
-    solids = [_world_solid(b, panel_size, scenario.base_dir) for b in buildings]
+    solids = [_world_solid(b, panel_size, scenario.base_dir, standoff_m) for b in buildings]
     parent = list(range(len(buildings)))
 
     def root(i: int) -> int:
@@ -1145,14 +1200,23 @@ class ClearanceField:
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         """points (m, 3) world metres -> (m,) signed distance to the nearest surface, negative inside."""
+        return self.nearest(points)[0]
+
+    def nearest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """points (m, 3) -> (signed distance (m,), outward unit direction (m, 3)).
+
+        The direction is the gradient of the signed distance: away from the
+        nearest surface point outside, towards it inside (zero with no meshes).
+        """
         points = np.asarray(points, dtype=float).reshape(-1, 3)
         if self._n == 0 or len(points) == 0:
-            return np.full(len(points), np.inf)
+            return np.full(len(points), np.inf), np.zeros((len(points), 3))
         points = points - self._origin
         chunk = max(1, _CHUNK_ELEMENTS // (10 * self._n))
-        return np.concatenate([self._signed(points[i:i + chunk]) for i in range(0, len(points), chunk)])
+        parts = [self._signed(points[i:i + chunk]) for i in range(0, len(points), chunk)]
+        return np.concatenate([d for d, _ in parts]), np.concatenate([u for _, u in parts])
 
-    def _signed(self, p: np.ndarray) -> np.ndarray:
+    def _signed(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n, m = self._n, len(p)
         g = p @ self._columns  # (m, 10 n), columns grouped [edge slot k][triangle]
         # squared distance to each edge segment k: |p - a_k|^2 - t (2 (p - a_k).e_k - t |e_k|^2)
@@ -1192,7 +1256,11 @@ class ClearanceField:
         face_inside = inside[rows, j][:, None]
         normal = np.where(face_inside, self._unit[j], normal)
         offset = np.where(face_inside, height[rows, j][:, None] * self._unit[j], offset)
-        return np.where((offset * normal).sum(1) < 0.0, -distance, distance)
+        sign = np.where((offset * normal).sum(1) < 0.0, -1.0, 1.0)
+        length = np.linalg.norm(offset, axis=1)
+        outward = np.where((length > 0.0)[:, None], offset / np.where(length > 0.0, length, 1.0)[:, None],
+                           normal / np.maximum(np.linalg.norm(normal, axis=1), 1e-300)[:, None])
+        return sign * distance, sign[:, None] * outward
 
 
 def clearance(points: np.ndarray, meshes: Sequence[trimesh.Trimesh]) -> np.ndarray:

@@ -120,10 +120,16 @@ class GuidanceConfig(_Model):
     vehicle_strength: PositiveFloat = Field(1.0, description="scale of the other-vehicle source strength 1/d^3 (paper Eq. 8)")
     stall_ratio: PositiveFloat = Field(0.3, description="the flow at a drone is stalling (a stagnation point: a wall face, a drone head-on) "
                                                         "below this fraction of its goal's own attraction; a sideways tie-break then blends in")
-    stall_angle_deg: float = Field(20.0, ge=0, le=90, description="a flow within this angle of straight away from the goal also counts as stalling, degrees")
+    stall_angle_deg: float = Field(20.0, gt=0, le=90, description="a flow within this angle of straight away from the goal also counts as stalling, degrees")
     tiebreak_gain: PositiveFloat = Field(0.5, description="strength of the sideways tie-break onset (a uniform flow to the left of the goal "
                                                           "direction, so nothing enters a building) as a fraction of the goal's attraction")
     ground_clearance: PositiveFloat = Field(0.1, description="below this height the descent command shrinks linearly to zero at z = 0, m")
+    standoff_margin: float = Field(0.1, ge=0, description="guidance steers around the buildings grown by the largest drone radius "
+                                                         "plus this margin, m (potential-flow paths graze the body they avoid)")
+    guard_distance: PositiveFloat = Field(0.05, description="within this distance of a guidance body (or inside it) the command's "
+                                                            "component into the body is removed, and inside it a push out is added, m")
+    mirror_goals: bool = Field(False, description="with the ground on, mirror the goal sinks too, so no flow at all crosses z = 0; "
+                                                  "off, the ground only pushes flow up, and long low flights stay level instead of bowing down")
 
 
 # ----------------------------------------------------------------------- buildings

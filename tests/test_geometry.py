@@ -392,3 +392,42 @@ def test_clearance_in_chunks_equals_point_by_point(meshes):
 
 def test_clearance_without_buildings_is_infinite():
     assert geo.clearance([[0.0, 0.0, 1.0], [2.0, 0.0, 1.0]], []).tolist() == [math.inf, math.inf]
+
+
+# ------------------------------------------------------------ grown (guidance) bodies
+
+def test_grown_primitives_match_closed_forms():
+    from pgflow_cli.scenario import Box, Cylinder, Gate, Torus
+
+    m = 0.25
+    box = geo.grown(Box(name="b", shape="box", size=(1.0, 0.6, 1.2), center=(0, 0, 0)), m)
+    assert box.size == pytest.approx((1.5, 1.1, 1.45))
+    cyl = geo.grown(Cylinder(name="c", shape="cylinder", radius=0.35, height=1.6, center=(0, 0, 0)), m)
+    assert (cyl.radius, cyl.height) == pytest.approx((0.6, 1.85))
+    gate = geo.grown(Gate(name="g", shape="gate", width=1.4, height=1.6, thickness=0.3, depth=0.4,
+                               center=(0, 0, 0)), m)
+    # the opening shrinks by the standoff on each side and under the lintel; the outside grows by it
+    assert (gate.width, gate.height) == pytest.approx((0.9, 1.35))
+    assert gate.width + 2 * gate.thickness == pytest.approx(1.4 + 2 * 0.3 + 2 * m)
+    assert gate.height + gate.thickness == pytest.approx(1.6 + 0.3 + m)
+    mesh = geo.building_mesh(gate, 0.25)
+    assert mesh.is_watertight and mesh.volume > 0
+    torus = Torus(name="t", shape="torus", major_radius=0.8, minor_radius=0.15, center=(0, 0, 1.5))
+    assert geo.grown(torus, m).minor_radius == pytest.approx(0.4)
+
+
+def test_grown_opening_that_closes_is_refused_naming_the_building():
+    from pgflow_cli.scenario import Gate
+
+    narrow = Gate(name="slot", shape="gate", width=0.4, height=1.6, thickness=0.3, depth=0.4, center=(0, 0, 0))
+    with pytest.raises(geo.GeometryError, match="'slot'.*opening closes"):
+        geo.grown(narrow, 0.25)
+
+
+def test_nearest_direction_is_the_outward_gradient_of_the_distance():
+    field = geo.ClearanceField([geo.box([1.0, 1.0, 1.0], 0.25)])
+    points = np.array([[0.8, 0.1, 0.5], [0.4, 0.1, 0.5], [0.1, 0.1, 1.3], [0.9, 0.9, 1.2]])
+    distance, outward = field.nearest(points)
+    np.testing.assert_allclose(distance, [0.3, -0.1, 0.3, 0.6], atol=1e-12)  # box spans [-.5,.5]^2 x [0,1]
+    np.testing.assert_allclose(outward[:3], [[1, 0, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
+    np.testing.assert_allclose(outward[3], np.array([2.0, 2.0, 1.0]) / 3.0, atol=1e-12)  # from the corner

@@ -1,0 +1,25 @@
+"""Potential flow around triangle meshes: source panels and point elements.
+
+Pure numpy/scipy, no I/O. Fluid convention throughout: a positive source
+pushes flow away from itself.
+"""
+
+from .elements import ground_images, point_source_normal_influence, point_source_velocity
+from .kernel import (FAR_FIELD_FACTOR, QUADRATURE_FACTOR, Panels, induced_velocity, panel_velocity,
+                     panel_velocity_exact, source_triangle_velocity)
+from .solver import GROUND_TOLERANCE, PanelSolver
+
+__all__ = [
+    "FAR_FIELD_FACTOR",
+    "GROUND_TOLERANCE",
+    "QUADRATURE_FACTOR",
+    "PanelSolver",
+    "Panels",
+    "ground_images",
+    "induced_velocity",
+    "panel_velocity",
+    "panel_velocity_exact",
+    "point_source_normal_influence",
+    "point_source_velocity",
+    "source_triangle_velocity",
+]
