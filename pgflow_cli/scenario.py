@@ -130,6 +130,16 @@ class GuidanceConfig(_Model):
                                                             "component into the body is removed, and inside it a push out is added, m")
     mirror_goals: bool = Field(False, description="with the ground on, mirror the goal sinks too, so no flow at all crosses z = 0; "
                                                   "off, the ground only pushes flow up, and long low flights stay level instead of bowing down")
+    solver: Literal["auto", "exact", "coupled", "scale"] = Field(
+        "auto", description="how each step solves the buildings' response: exact (float64, the exact panel kernel everywhere), "
+                            "coupled (every building with every other, a compressed float32 inverse and a Gauss-point far field: "
+                            "within 0.01 degree of exact), scale (buildings closer than cluster_gap solved together, each cluster alone, "
+                            "each drone coupled to the clusters within scale_radius: for large scenes), "
+                            "auto (exact up to exact_panels panels, scale above scale_panels, coupled between)")
+    exact_panels: int = Field(500, ge=0, description="solver auto: the exact path up to this many panels")
+    scale_panels: int = Field(6000, ge=1, description="solver auto: the scale mode above this many panels")
+    cluster_gap: PositiveFloat = Field(1.0, description="scale mode: buildings whose bounding boxes are closer than this are solved together, m")
+    scale_radius: PositiveFloat = Field(4.0, description="scale mode: a drone is coupled to the clusters whose bounding spheres are within this distance, m")
 
 
 # ----------------------------------------------------------------------- buildings
@@ -548,8 +558,13 @@ class _Source:
     def build_meshes(self, scenario: Scenario) -> tuple[BuildingMesh, ...]:
         from pgflow_cli import geometry
 
+        from pgflow_cli.guidance import standoff
+
         try:
-            return geometry.scene_meshes(scenario)
+            meshes = geometry.scene_meshes(scenario)
+            if scenario.buildings:  # the grown bodies guidance solves for: openings must stay open
+                geometry.scene_meshes(scenario, standoff(scenario))
+            return meshes
         except geometry.GeometryError as exc:
             raise self.error(_building_loc(scenario, exc), str(exc)) from None
 

@@ -18,6 +18,9 @@ drones:
   - {name: red, start: [-3.0, -3.0, 1.25], follow: star, tello: {ip: 192.168.1.61}, rigid_body: 1}
   - {name: blue, start: [-3.8, 0, 0.5], follow: star, tello: {ip: 192.168.1.62}, rigid_body: 2}
   - {name: green, start: [-3.0, 3.0, 1.45], follow: star, tello: {ip: 192.168.1.63}, rigid_body: 3}
+# the walk keeps 1 m from the walls: the three followers ring the target about 0.9 m apart
+# (they repel each other), and guidance has no term for the arena walls
+sim: {target_margin_m: 1.0}
 targets:
   # slower than the drones (0.5 m/s) so that they can keep up
   - {name: star, kind: random_walk, start: [0, 0, 1], speed: 0.25, seed: 4, hold_s: 6}

@@ -209,6 +209,17 @@ def test_buildings_touching_along_an_edge_are_refused_naming_both(tmp_path):
     assert "'block'" in message and "'annex'" in message
 
 
+def test_gate_too_narrow_for_the_guidance_standoff_is_refused(tmp_path):
+    data = copy.deepcopy(BASE)
+    # 0.4 m wide: a 0.15 m drone fits, but the guidance body (grown by 0.15 + 0.1 m) closes it
+    data["buildings"].append({"name": "slot", "shape": "gate", "width": 0.4, "height": 1.6, "thickness": 0.2,
+                              "depth": 0.3, "center": [2.5, -2.5, 0.0]})
+    path, text = _write(tmp_path, data)
+    message = _error_line(_check(path))
+    assert message.startswith(f"{path}:{_line(text, 'name: slot')}: buildings[2]: "), message
+    assert "opening closes" in message and "standoff" in message
+
+
 def test_overlapping_buildings_are_merged_into_one_row(tmp_path):
     data = copy.deepcopy(BASE)
     data["buildings"].append({"name": "annex", "shape": "box", "size": [1.0, 1.0, 0.5], "center": [0.8, 0.3, 0.0]})

@@ -1,0 +1,545 @@
+"""Real flights for ``pgflow fly``: the mocap pose source, the Tello command sink and the flight driver.
+
+``fly`` runs the same :class:`~pgflow_cli.loop.Loop` as ``sim``; only the two
+edges differ:
+
+* :class:`MocapPoses` (the pose source) reads the latest ENU pose of every
+  drone's rigid body from a :class:`~pgflow_cli.natnet.NatNetClient`; the age
+  of a pose is the time since its datagram arrived, its velocity the finite
+  difference of successive distinct samples;
+* :class:`TelloCommands` (the command sink) sends every drone that is not
+  landing one rc packet per tick through a :class:`~pgflow_cli.tello.TelloFleet`
+  (ENU velocity rotated with the mocap yaw), and ``land`` once to a drone that
+  enters LANDING.
+
+:func:`preflight` checks mocap and Tellos before anything takes off (raising
+:class:`~pgflow_cli.safety.PreflightRefused`); :func:`run_fly` takes off, runs
+the loop paced to the wall clock with the safety monitors of
+:mod:`pgflow_cli.safety`, and lands everything that is still up however the
+loop ends.  While it runs, the first SIGINT (Ctrl-C) or SIGTERM lands every
+drone, the second sends ``emergency`` to every drone and stops the loop.
+
+All positions ENU metres, velocities m/s, times s.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Callable, Mapping, Sequence
+
+import numpy as np
+
+from pgflow_cli.loop import (ContactMonitor, Event, GuidanceLaw, Loop, LoopResult, MissionConfig, Missions, Poses,
+                             State, TickRecord, WallClock)
+from pgflow_cli.safety import (Geofence, LandSwitch, MocapWatchdog, PreflightRefused, ProximityAlarm, Refusal,
+                               TickClearance, check_batteries, check_mocap)
+
+if TYPE_CHECKING:
+    from pgflow_cli.natnet import NatNetClient, RigidBodyPose, ServerInfo
+    from pgflow_cli.scenario import Scenario
+    from pgflow_cli.tello import TelloFleet
+
+log = logging.getLogger(__name__)
+
+#: signals that land every drone (first) and send emergency (second) during a flight
+FLIGHT_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+#: how long the end of a flight waits for the threads that sent land/emergency from a signal, s
+_SIGNAL_THREAD_JOIN_S = 2.0
+
+
+# ----------------------------------------------------------------- mocap side
+
+@dataclass(frozen=True)
+class MocapSample:
+    """The mocap view of N drones at one instant (ENU).
+
+    positions : (N, 3) m, NaN where never tracked;  yaw_rad : (N,) NaN likewise;
+    seen : (N,) the rigid body is in the stream;  tracked : (N,) tracked in its latest frame;
+    received : (N,) ``time.monotonic()`` of the latest valid sample (NaN: none);
+    ages_s : (N,) now - received (inf: none);  rates_hz : (N,) valid samples per second.
+    """
+
+    positions: np.ndarray
+    yaw_rad: np.ndarray
+    seen: np.ndarray
+    tracked: np.ndarray
+    received: np.ndarray
+    ages_s: np.ndarray
+    rates_hz: np.ndarray
+
+
+def sample_bodies(latest: Mapping[int, "RigidBodyPose"], rigid_bodies: Sequence[int], now: float) -> MocapSample:
+    """Gather the poses of ``rigid_bodies`` (N ids) from a client's ``latest()`` into arrays, as of ``now``."""
+    n = len(rigid_bodies)
+    positions = np.full((n, 3), math.nan)
+    yaw = np.full(n, math.nan)
+    seen = np.zeros(n, dtype=bool)
+    tracked = np.zeros(n, dtype=bool)
+    received = np.full(n, math.nan)
+    rates = np.zeros(n)
+    for i, body in enumerate(rigid_bodies):
+        pose = latest.get(body)
+        if pose is None:
+            continue
+        seen[i], tracked[i] = True, pose.tracking_valid
+        positions[i] = pose.position_enu
+        yaw[i], received[i], rates[i] = pose.yaw_rad, pose.received_monotonic, pose.rate_hz
+    ages = np.where(np.isfinite(received), now - np.nan_to_num(received), math.inf)
+    return MocapSample(positions, yaw, seen, tracked, received, ages, rates)
+
+
+class MocapPoses:
+    """The pose source of a real flight: each drone's rigid body from a NatNet client.
+
+    rigid_bodies : N Motive rigid-body ids, in drone order.  The velocity of a
+    drone is the difference of its two latest distinct samples over their
+    receive times (zero until it has two); a stale drone keeps its last
+    position and velocity while its age grows.
+    """
+
+    def __init__(self, client: "NatNetClient", rigid_bodies: Sequence[int],
+                 clock: Callable[[], float] = time.monotonic):
+        self.client = client
+        self.rigid_bodies = tuple(int(b) for b in rigid_bodies)
+        self.clock = clock
+        n = len(self.rigid_bodies)
+        self.velocities = np.zeros((n, 3))
+        self.last: MocapSample | None = None
+        self._rate_sum = np.zeros(n)
+        self._rate_min = np.full(n, math.inf)
+        self._reads = 0
+
+    def sample(self) -> MocapSample:
+        """The current mocap view (no velocity update)."""
+        return sample_bodies(self.client.latest(), self.rigid_bodies, self.clock())
+
+    def poses(self, t: float) -> Poses:
+        sample = self.sample()
+        if self.last is not None:
+            dt = sample.received - self.last.received
+            moved = np.isfinite(dt) & (dt > 0)
+            self.velocities[moved] = (sample.positions[moved] - self.last.positions[moved]) / dt[moved, None]
+        self.last = sample
+        self._reads += 1
+        self._rate_sum += sample.rates_hz
+        self._rate_min = np.minimum(self._rate_min, sample.rates_hz)
+        return Poses(sample.positions.copy(), self.velocities.copy(), sample.ages_s.copy())
+
+    def lost_for(self, seconds: float) -> np.ndarray:
+        """(N,) True where the latest pose the loop read is older than ``seconds``."""
+        if self.last is None:
+            return np.zeros(len(self.rigid_bodies), dtype=bool)
+        return ~(self.last.ages_s <= seconds)
+
+    def rates(self) -> tuple[np.ndarray, np.ndarray]:
+        """(mean, min) per drone of the rigid-body rate (Hz) seen at the loop's reads."""
+        if self._reads == 0:
+            zeros = np.zeros(len(self.rigid_bodies))
+            return zeros, zeros
+        return self._rate_sum / self._reads, self._rate_min.copy()
+
+
+# ------------------------------------------------------------------ Tello side
+
+class TelloCommands:
+    """The command sink of a real flight: rc to flying drones, ``land`` once to each landing drone.
+
+    A drone whose pose is older than ``hold_age_s`` gets exactly rc 0 (no
+    velocity P-loop on a stale measurement).  With ``dry_run`` nothing is sent
+    (the loop still runs and logs).  :meth:`land` and :meth:`emergency` may be
+    called from any thread.
+    """
+
+    def __init__(self, fleet: "TelloFleet | None", names: Sequence[str], mocap: MocapPoses, hold_age_s: float,
+                 dry_run: bool = False):
+        if fleet is None and not dry_run:
+            raise ValueError("a flight that sends commands needs a Tello fleet")
+        self.fleet = fleet
+        self.names = tuple(names)
+        self.mocap = mocap
+        self.hold_age_s = float(hold_age_s)
+        self.dry_run = bool(dry_run)
+        self._lock = threading.Lock()
+        self._land_sent = np.zeros(len(self.names), dtype=bool)
+        self.rc_sent = np.zeros(len(self.names), dtype=int)   # rc packets sent per drone
+        self._rc_span = np.full((2, len(self.names)), math.nan)  # monotonic time of the first and last rc
+        self.emergency_sent = False
+
+    @property
+    def land_sent(self) -> np.ndarray:
+        """(N,) True where ``land`` was sent (or would have been, in a dry run)."""
+        with self._lock:
+            return self._land_sent.copy()
+
+    def send(self, t: float, commands: np.ndarray, states: np.ndarray) -> None:
+        states = np.asarray(states)
+        self.land((states == State.LANDING) | (states == State.LANDED))
+        if self.dry_run:
+            return
+        sample = self.mocap.last
+        commands = np.asarray(commands, dtype=float).reshape(len(self.names), 3)
+        fresh = (sample.ages_s <= self.hold_age_s)[:, None]
+        commands = np.where(fresh, commands, 0.0)
+        measured = np.where(fresh, self.mocap.velocities, 0.0)
+        yaw = np.nan_to_num(sample.yaw_rad)
+        up = ~self.fleet.grounded
+        self.fleet.send_velocity(commands, yaw, measured)
+        now = time.monotonic()
+        self.rc_sent += up
+        self._rc_span[0] = np.where(up & np.isnan(self._rc_span[0]), now, self._rc_span[0])
+        self._rc_span[1] = np.where(up, now, self._rc_span[1])
+
+    def rc_rate_hz(self) -> np.ndarray:
+        """(N,) rc packets per second of wall time while rc was sent to each drone (NaN: fewer than two)."""
+        span = self._rc_span[1] - self._rc_span[0]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where((self.rc_sent > 1) & (span > 0), (self.rc_sent - 1) / span, math.nan)
+
+    def land(self, mask: np.ndarray) -> tuple[str, ...]:
+        """Send ``land`` to the drones in ``mask`` (N,) that were not sent it yet; never blocks."""
+        with self._lock:
+            chosen = np.asarray(mask, dtype=bool) & ~self._land_sent
+            self._land_sent |= chosen
+        names = tuple(self.names[i] for i in np.flatnonzero(chosen))
+        if names and not self.dry_run:
+            self.fleet.land_all(names)
+        if names:
+            log.info("land sent to %s", ", ".join(names))
+        return names
+
+    def land_all(self) -> tuple[str, ...]:
+        return self.land(np.ones(len(self.names), dtype=bool))
+
+    def emergency(self) -> None:
+        """Motors off on every drone, now."""
+        self.emergency_sent = True
+        if not self.dry_run:
+            self.fleet.emergency_all()
+        log.warning("emergency sent to every drone")
+
+
+class FlightMissions(Missions):
+    """Missions of a real flight: a landing drone whose mocap is lost also ends its mission.
+
+    ``lost()`` -> (N,) bool: the drone's pose has been stale for long enough that
+    it is down by its own land manoeuvre (see ``fly.lost_landing_s``); the log
+    never shows it landed, so the flight report counts it as not finished.
+    """
+
+    def __init__(self, *args, lost: Callable[[], np.ndarray], **kwargs):
+        super().__init__(*args, **kwargs)
+        self._lost = lost
+
+    def terminal(self) -> np.ndarray:
+        return super().terminal() | ((self.states == State.LANDING) & self._lost())
+
+
+# -------------------------------------------------------------- interruptions
+
+class EmergencyStop(Exception):
+    """The second interrupt of a flight: emergency was sent to every drone."""
+
+
+class FlightInterrupts:
+    """Staged signal handling during a flight (a context manager; main thread only).
+
+    First signal: ``switch.trigger`` (the loop lands everyone and watches them
+    down) and ``sink.land_all()`` at once.  Second: ``sink.emergency()`` and
+    :class:`EmergencyStop` is raised in the loop.  Fleet calls go through
+    threads: a signal handler runs in the main thread, possibly while the loop
+    holds the fleet's send lock.
+    """
+
+    def __init__(self, sink: TelloCommands, switch: LandSwitch, signals: Sequence[int] = FLIGHT_SIGNALS):
+        self.sink, self.switch, self.signals = sink, switch, tuple(signals)
+        self.count = 0
+        self._previous: dict[int, object] = {}
+        self._threads: list[threading.Thread] = []
+
+    def _run(self, target: Callable[[], object]) -> None:
+        thread = threading.Thread(target=target, name="flight-interrupt", daemon=True)
+        self._threads.append(thread)
+        thread.start()
+
+    def handle(self, signum: int, frame=None) -> None:
+        self.count += 1
+        name = signal.Signals(signum).name
+        if self.count == 1:
+            log.warning("%s: landing every drone (again for emergency)", name)
+            self.switch.trigger(f"{name} received")
+            self._run(self.sink.land_all)
+            return
+        self._run(self.sink.emergency)
+        raise EmergencyStop(f"{name} received twice: emergency sent to every drone")
+
+    def join(self) -> None:
+        for thread in self._threads:
+            thread.join(_SIGNAL_THREAD_JOIN_S)
+
+    def __enter__(self) -> "FlightInterrupts":
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.signals:
+                self._previous[sig] = signal.signal(sig, self.handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
+        self._previous.clear()
+        self.join()
+
+
+# ---------------------------------------------------------------- pre-flight
+
+@dataclass(frozen=True)
+class Preflight:
+    """What pre-flight measured, for the plan shown before take-off."""
+
+    names: tuple[str, ...]
+    rigid_bodies: tuple[int, ...]
+    mocap: MocapSample
+    frame_rate_hz: float                 # NatNet frames per second at the client
+    server: "ServerInfo"
+    batteries: Mapping[str, int]         # %, per drone
+    connect_s: Mapping[str, float]       # Tello connect time, s, per drone
+
+
+def preflight(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet") -> Preflight:
+    """Check mocap and Tellos before take-off; raise :class:`PreflightRefused` naming the drones.
+
+    Waits up to ``fly.mocap_timeout_s`` for the NatNet server and its first
+    frame, listens ``fly.preflight_mocap_s``, checks every rigid body
+    (:func:`~pgflow_cli.safety.check_mocap`), then connects every Tello and
+    reads its battery (:func:`~pgflow_cli.safety.check_batteries`).
+    """
+    from pgflow_cli.tello import TelloCommandError
+
+    cfg = scenario.fly
+    mocap = scenario.arena.mocap
+    where = f"{mocap.server}:{mocap.command_port} ({'multicast ' + mocap.group if mocap.multicast else 'unicast'})"
+    names = tuple(d.name for d in scenario.drones)
+    bodies = tuple(int(d.rigid_body) for d in scenario.drones)
+    info = client.wait_for_server_info(cfg.mocap_timeout_s)
+    if info is None:
+        raise PreflightRefused([Refusal(None, f"mocap: no answer from the NatNet server {where} within "
+                                              f"{cfg.mocap_timeout_s:g} s (is Motive running and streaming?)")])
+    if not client.wait_for_frames(1, cfg.mocap_timeout_s):
+        raise PreflightRefused([Refusal(None, f"mocap: {info.app_name} at {where} answered but sent no frames "
+                                              f"within {cfg.mocap_timeout_s:g} s")])
+    time.sleep(cfg.preflight_mocap_s)
+    sample = sample_bodies(client.latest(), bodies, time.monotonic())
+    frame_rate = client.stats().frame_rate_hz
+    refusals = check_mocap(names, bodies, np.array([d.start for d in scenario.drones], dtype=float),
+                           seen=sample.seen, tracked=sample.tracked, positions=sample.positions,
+                           rates_hz=sample.rates_hz, ages_s=sample.ages_s,
+                           start_tolerance_m=cfg.start_tolerance_m, min_rate_hz=cfg.min_mocap_rate_hz,
+                           max_age_s=cfg.mocap_hold_age_s)
+    batteries: dict[str, int] = {}
+    connect_s: dict[str, float] = {}
+    try:
+        connect_s = fleet.connect()
+        batteries = fleet.battery()
+    except TelloCommandError as exc:
+        refusals += [Refusal(name, f"Tello {exc.command!r}: {why}") for name, why in exc.failures.items()]
+    else:
+        refusals += check_batteries(names, [batteries[n] for n in names],
+                                    [d.tello.battery_floor_pct for d in scenario.drones])
+    if refusals:
+        raise PreflightRefused(refusals)
+    return Preflight(names, bodies, sample, frame_rate, info, batteries, connect_s)
+
+
+# ------------------------------------------------------------------ the flight
+
+class SummaryRecorder:
+    """Wraps the log writer: forwards ticks and events, and keeps the numbers of the flight summary."""
+
+    def __init__(self, writer):
+        self.writer = writer
+        self.ticks = 0
+        self.first_wall = math.nan
+        self.last_wall = math.nan
+        self.loop_s_max = 0.0
+        self.loop_s_sum = 0.0
+        self.late_s_max = 0.0
+        self.events: list[Event] = []
+
+    def write_tick(self, record: TickRecord) -> None:
+        now = time.monotonic()
+        if self.ticks == 0:
+            self.first_wall = now
+        self.last_wall = now
+        self.ticks += 1
+        self.loop_s_sum += record.loop_s
+        self.loop_s_max = max(self.loop_s_max, record.loop_s)
+        self.late_s_max = max(self.late_s_max, record.late_s)
+        self.writer.write_tick(record)
+
+    def write_events(self, events: Sequence[Event]) -> None:
+        self.events.extend(events)
+        self.writer.write_events(events)
+
+    def kinds(self) -> dict[str, int]:
+        counts: dict[str, int] = {}
+        for e in self.events:
+            counts[e.kind] = counts.get(e.kind, 0) + 1
+        return counts
+
+
+@dataclass(frozen=True)
+class FlyRun:
+    """A finished (or stopped) flight: where its log is, how it ended, what was measured."""
+
+    folder: Path
+    outcome: str                         # "done", "duration", "emergency", "takeoff failed: ..."
+    result: LoopResult | None            # None when the loop did not end by itself
+    summary: dict = field(default_factory=dict)   # also in the log folder as flight.json
+    dry_run: bool = False
+
+    @property
+    def failed(self) -> bool:
+        """The flight was cut short (emergency, take-off failure), whatever the report says."""
+        return self.outcome not in ("done", "duration")
+
+
+def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | None", *,
+            meshes: Sequence | None = None, duration_s: float | None = None, dry_run: bool = False,
+            out_dir: str | Path = "logs", command_line: str = "", preflight_result: Preflight | None = None,
+            on_tick: Callable[[float], None] | None = None, guidance: GuidanceLaw | None = None,
+            mission: MissionConfig | None = None) -> FlyRun:
+    """Take off, fly ``scenario`` through the shared loop paced to the wall clock, and land.
+
+    ``duration_s`` (default ``fly.duration_s``) is the flight time after which
+    every drone is landed; the loop then watches them down for up to
+    ``fly.lost_landing_s`` more.  However the loop ends, every drone not down is
+    sent ``land`` (never blocking).  With ``dry_run`` the loop runs on live
+    mocap without take-off, rc or land.  Exceptions other than an emergency stop
+    propagate, after landing every drone.
+    """
+    from pgflow_cli.logs import mesh_records, start_log
+    from pgflow_cli.sim import building_clearance, targets_from_scenario
+    from pgflow_cli.tello import TelloError
+
+    cfg = scenario.fly
+    if meshes is None:
+        from pgflow_cli.geometry import scene_meshes
+
+        meshes = scene_meshes(scenario)
+    if guidance is None:
+        from pgflow_cli.guidance import Guidance
+
+        guidance = Guidance.from_scenario(scenario)
+    duration_s = cfg.duration_s if duration_s is None else float(duration_s)
+    mission = mission or MissionConfig.from_scenario(scenario)
+    names = tuple(d.name for d in scenario.drones)
+    radii = np.array([d.radius for d in scenario.drones])
+    bounds = np.array(scenario.arena.bounds, dtype=float)
+    # monitors and a walking target only ask "closer than radius + margin?": exact within that reach is enough
+    reach_m = max(float(radii.max()) + max(cfg.building_margin_m, cfg.clearance_alarm_m),
+                  scenario.sim.target_margin_m)
+    near_clearance = building_clearance(meshes, reach_m=reach_m)
+    clearance = TickClearance(near_clearance) if near_clearance is not None else None
+
+    mocap = MocapPoses(client, [d.rigid_body for d in scenario.drones])
+    sink = TelloCommands(fleet, names, mocap, cfg.mocap_hold_age_s, dry_run=dry_run)
+    switch = LandSwitch(names, deadline_s=duration_s)
+    missions = FlightMissions(names, np.array([d.start for d in scenario.drones], dtype=float),
+                              [d.goals or () for d in scenario.drones], [d.follow for d in scenario.drones],
+                              targets_from_scenario(scenario, near_clearance), mission,
+                              lost=lambda: mocap.lost_for(cfg.mocap_land_age_s + cfg.lost_landing_s))
+    monitors = (
+        ContactMonitor(names, radii, bounds, clearance),
+        MocapWatchdog(names, cfg.mocap_hold_age_s, cfg.mocap_land_age_s),
+        Geofence(names, radii, bounds, cfg.geofence_margin_m, clearance, cfg.building_margin_m, cfg.breach_hold_s),
+        ProximityAlarm(names, radii, cfg.separation_alarm_m, cfg.clearance_alarm_m, clearance),
+        switch,
+    )
+    extra = {"duration_s": duration_s, "dry_run": dry_run, "realtime": True}
+    if preflight_result is not None:
+        extra["preflight"] = {"batteries_pct": dict(preflight_result.batteries),
+                              "mocap_frame_rate_hz": preflight_result.frame_rate_hz,
+                              "mocap_server": f"{preflight_result.server.app_name} "
+                                              + ".".join(map(str, preflight_result.server.app_version)),
+                              "natnet": ".".join(map(str, preflight_result.server.natnet_version[:2]))}
+    outcome, result, takeoff_s = "done", None, None
+    wall0 = time.monotonic()
+    with start_log(out_dir, scenario, meshes=mesh_records(meshes), mission=mission, seed=None,
+                   source="fly-dry-run" if dry_run else "fly", command_line=command_line, extra=extra) as writer:
+        recorder = SummaryRecorder(writer)
+        with FlightInterrupts(sink, switch) as interrupts:
+            try:
+                takeoff_error = None
+                if not dry_run:
+                    t0 = time.monotonic()
+                    try:
+                        fleet.takeoff()
+                    except TelloError as exc:
+                        takeoff_error = str(exc)
+                        recorder.write_events([Event(0.0, 0, "takeoff_failed", names, takeoff_error)])
+                    else:
+                        takeoff_s = time.monotonic() - t0
+                        recorder.write_events([Event(0.0, 0, "takeoff", names, f"airborne after {takeoff_s:.2f} s")])
+                if takeoff_error is None:
+                    loop = Loop(names, mocap, sink, guidance, missions, scenario.guidance.rate_hz,
+                                monitors=monitors, recorder=recorder, clock=WallClock(), on_tick=on_tick)
+                    result = loop.run(duration_s + cfg.lost_landing_s)
+                    outcome = result.reason
+                else:
+                    outcome = f"take-off failed: {takeoff_error}"
+            except EmergencyStop as exc:
+                outcome = "emergency"
+                t, tick = recorder.ticks / scenario.guidance.rate_hz, recorder.ticks
+                # the first interrupt's land_all, if no tick ran since to record it
+                recorder.write_events([*switch.announce(t, tick), Event(t, tick, "emergency", names, str(exc))])
+            except BaseException as exc:
+                sink.land_all()
+                recorder.write_events([Event(recorder.ticks / scenario.guidance.rate_hz, recorder.ticks,
+                                             "aborted", names, f"{type(exc).__name__}: {exc}: landing all")])
+                raise
+            finally:
+                if interrupts.count < 2 and not sink.emergency_sent:
+                    sink.land(~missions.terminal())
+                interrupts.join()
+    wall_s = time.monotonic() - wall0
+    summary = _summary(recorder, mocap, sink, scenario.guidance.rate_hz, takeoff_s, wall_s, outcome,
+                       preflight_result)
+    (writer.folder / "flight.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    log.info("fly %s: %s, %d ticks, log in %s", scenario.name, outcome, recorder.ticks, writer.folder)
+    return FlyRun(writer.folder, outcome, result, summary, dry_run)
+
+
+def _summary(recorder: SummaryRecorder, mocap: MocapPoses, sink: TelloCommands, rate_hz: float,
+             takeoff_s: float | None, wall_s: float, outcome: str, pre: Preflight | None) -> dict:
+    """The measured numbers of a flight (JSON-ready)."""
+    loop_wall = recorder.last_wall - recorder.first_wall if recorder.ticks > 1 else math.nan
+    rate_mean, rate_min = mocap.rates()
+    kinds = recorder.kinds()
+
+    def number(x: float) -> float | None:
+        return round(float(x), 6) if math.isfinite(x) else None
+
+    return {
+        "outcome": outcome,
+        "ticks": recorder.ticks,
+        "rate_hz": rate_hz,
+        "loop_rate_hz": number((recorder.ticks - 1) / loop_wall) if recorder.ticks > 1 else None,
+        "overruns": kinds.get("overrun", 0),
+        "late_max_ms": number(recorder.late_s_max * 1e3),
+        "tick_work_mean_ms": number(recorder.loop_s_sum / recorder.ticks * 1e3) if recorder.ticks else None,
+        "tick_work_max_ms": number(recorder.loop_s_max * 1e3),
+        "rc_packets": dict(zip(sink.names, sink.rc_sent.tolist())),
+        "rc_rate_hz": dict(zip(sink.names, [number(r) for r in sink.rc_rate_hz()])),
+        "mocap_rate_hz_mean": dict(zip(sink.names, [number(r) for r in rate_mean])),
+        "mocap_rate_hz_min": dict(zip(sink.names, [number(r) for r in rate_min])),
+        "takeoff_s": number(takeoff_s) if takeoff_s is not None else None,
+        "wall_s": number(wall_s),
+        "events": kinds,
+        "batteries_pct": dict(pre.batteries) if pre is not None else None,
+    }

@@ -1,0 +1,371 @@
+"""Safety of real flights: the pre-flight checks and in-flight monitors of ``pgflow fly``.
+
+Pre-flight (pure functions over arrays; each returns :class:`Refusal` lines
+that name the drone):
+
+* :func:`check_plan` -- every drone can be flown (Tello link, rigid body) and
+  its start and goals, and every target point, lie inside the geofence;
+* :func:`check_mocap` -- every rigid body is streamed, tracked, fresh, at a
+  healthy rate and within a tolerance of its start (horizontally: the drones
+  sit on the floor below their starts before take-off);
+* :func:`check_batteries` -- every battery at or above its floor.
+
+In flight, :class:`~pgflow_cli.loop.SafetyMonitor` objects for the shared loop
+(each ``check(view) -> SafetyResponse``, one action per drone, events when a
+condition begins or ends, never every tick):
+
+* :class:`MocapWatchdog` -- a pose older than ``hold_age_s`` holds the drone
+  (zero velocity, rc 0), older than ``land_age_s`` lands it;
+* :class:`Geofence` -- outside the arena walls and ceiling shrunk by a margin,
+  or closer than its radius plus a margin to a building: hold, and land if
+  still out after ``hold_s``;
+* :class:`ProximityAlarm` -- separation and clearance alarms (events only);
+* :class:`LandSwitch` -- lands everyone on request (Ctrl-C, from any thread)
+  or when the flight time is over.
+
+Drones that are landing or landed are left alone by every monitor: the land
+manoeuvre is the drone's own.  All positions ENU metres, times seconds.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+from pgflow_cli.loop import Action, Event, SafetyResponse, State, TickView
+from pgflow_cli.scenario import WaypointTarget
+
+log = logging.getLogger(__name__)
+
+#: clearance (m,) in metres of points (m, 3) to the nearest building; negative inside
+ClearanceFn = Callable[[np.ndarray], np.ndarray]
+
+# staged responses compare loop times; this absorbs the rounding of tick / rate
+_TIME_EPS_S = 1e-9
+
+
+# ------------------------------------------------------------------ refusals
+
+@dataclass(frozen=True)
+class Refusal:
+    """One reason not to fly; ``drone`` is None when it is about no single drone."""
+
+    drone: str | None
+    reason: str
+
+    def __str__(self) -> str:
+        return self.reason if self.drone is None else f"{self.drone}: {self.reason}"
+
+
+class PreflightRefused(Exception):
+    """Pre-flight found reasons not to fly; ``str()`` is one line (the first reason, and how many more)."""
+
+    def __init__(self, refusals: Sequence[Refusal]):
+        self.refusals = tuple(refusals)
+        more = len(self.refusals) - 1
+        super().__init__("pre-flight refused: " + str(self.refusals[0])
+                         + (f" (and {more} more: {'; '.join(map(str, self.refusals[1:]))})" if more else ""))
+
+    @property
+    def drones(self) -> tuple[str, ...]:
+        """The drones named by the refusals, in order, without repeats."""
+        return tuple(dict.fromkeys(r.drone for r in self.refusals if r.drone is not None))
+
+
+def _xyz(point: Sequence[float]) -> str:
+    return "(" + ", ".join(f"{v:g}" for v in point) + ")"
+
+
+# ------------------------------------------------------------------ geofence
+
+def geofence_box(bounds: np.ndarray, margin_m: float) -> np.ndarray:
+    """The geofence (2, 3): the arena ``bounds`` (2, 3) with walls and ceiling moved in by ``margin_m``.
+
+    The floor is not fenced (its lower z is -inf): drones take off from it and
+    land on it, and going below it is a ground collision, not a breach.
+    """
+    bounds = np.asarray(bounds, dtype=float).reshape(2, 3)
+    box = bounds + np.array([[margin_m, margin_m, 0.0], [-margin_m, -margin_m, -margin_m]])
+    box[0, 2] = -math.inf
+    return box
+
+
+def inside_box(points: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """(..., 3) points -> (...,) True where inside ``box`` (2, 3), faces included; NaN is outside."""
+    points = np.asarray(points, dtype=float)
+    return np.all((points >= box[0]) & (points <= box[1]), axis=-1)
+
+
+# ------------------------------------------------------------------ pre-flight
+
+def check_plan(scenario) -> list[Refusal]:
+    """Can this scenario be flown?  Mocap block, Tello links, rigid bodies, points inside the geofence."""
+    refusals: list[Refusal] = []
+    if scenario.arena.mocap is None:
+        refusals.append(Refusal(None, "arena.mocap is missing: fly needs the motion-capture server's address"))
+    box = geofence_box(np.array(scenario.arena.bounds), scenario.fly.geofence_margin_m)
+    fence = (f"the geofence (arena bounds shrunk by fly.geofence_margin_m = {scenario.fly.geofence_margin_m:g} m: "
+             f"{_xyz(box[0, :2])} to {_xyz(box[1])} m)")
+    for drone in scenario.drones:
+        if drone.tello is None:
+            refusals.append(Refusal(drone.name, "has no tello: {ip: ...} block"))
+        if drone.rigid_body is None:
+            refusals.append(Refusal(drone.name, "has no rigid_body id: fly cannot track it"))
+        points = [("start", drone.start)] + [(f"goal {k + 1}", g) for k, g in enumerate(drone.goals or ())]
+        for what, point in points:
+            if not inside_box(np.array(point), box):
+                refusals.append(Refusal(drone.name, f"{what} {_xyz(point)} is outside {fence}"))
+    for target in scenario.targets:
+        points = target.points if isinstance(target, WaypointTarget) else (target.start,)
+        for point in points:
+            if not inside_box(np.array(point), box):
+                refusals.append(Refusal(None, f"target {target.name}: {_xyz(point)} is outside {fence}"))
+    return refusals
+
+
+def check_mocap(names: Sequence[str], rigid_bodies: Sequence[int], starts: np.ndarray, *,
+                seen: np.ndarray, tracked: np.ndarray, positions: np.ndarray, rates_hz: np.ndarray,
+                ages_s: np.ndarray, start_tolerance_m: float, min_rate_hz: float,
+                max_age_s: float) -> list[Refusal]:
+    """Pre-flight verdict on N drones' rigid bodies.
+
+    starts, positions : (N, 3) m (positions ENU, NaN where never tracked);
+    seen, tracked : (N,) bool (in the stream at all; tracked in its latest frame);
+    rates_hz : (N,) valid samples per second; ages_s : (N,) age of the latest valid sample.
+    A drone passes with a tracked body, ``age <= max_age_s``, ``rate >= min_rate_hz`` and a
+    horizontal distance to its start ``<= start_tolerance_m``.
+    """
+    starts = np.asarray(starts, dtype=float).reshape(-1, 3)
+    positions = np.asarray(positions, dtype=float).reshape(-1, 3)
+    offset = np.linalg.norm(positions[:, :2] - starts[:, :2], axis=1)
+    refusals: list[Refusal] = []
+    for i, (name, body) in enumerate(zip(names, rigid_bodies)):
+        if not seen[i]:
+            refusals.append(Refusal(name, f"rigid body {body} is not in the mocap stream"))
+        elif not tracked[i] or not np.all(np.isfinite(positions[i])):
+            refusals.append(Refusal(name, f"rigid body {body} is not tracked (markers hidden or body disabled?)"))
+        elif not ages_s[i] <= max_age_s:
+            refusals.append(Refusal(name, f"rigid body {body}: latest pose is {ages_s[i]:.2f} s old "
+                                          f"(more than {max_age_s:g} s)"))
+        elif not rates_hz[i] >= min_rate_hz:
+            refusals.append(Refusal(name, f"rigid body {body} streams at {rates_hz[i]:.0f} Hz, "
+                                          f"below fly.min_mocap_rate_hz = {min_rate_hz:g} Hz"))
+        elif not offset[i] <= start_tolerance_m:
+            refusals.append(Refusal(name, f"is at {_xyz(np.round(positions[i], 2))} m, {offset[i]:.2f} m "
+                                          f"(horizontally) from its start {_xyz(starts[i])}: place it within "
+                                          f"fly.start_tolerance_m = {start_tolerance_m:g} m"))
+    return refusals
+
+
+def check_batteries(names: Sequence[str], batteries_pct: Sequence[int],
+                    floors_pct: Sequence[int]) -> list[Refusal]:
+    """Refuse every drone whose battery (%) is below its floor (%); at the floor is enough."""
+    return [Refusal(name, f"battery {battery} % is below its floor {floor} % (tello.battery_floor_pct)")
+            for name, battery, floor in zip(names, batteries_pct, floors_pct) if battery < floor]
+
+
+# ------------------------------------------------------------------ monitors
+
+def _airborne(states: np.ndarray) -> np.ndarray:
+    states = np.asarray(states)
+    return (states != State.LANDING) & (states != State.LANDED)
+
+
+def _actions(land: np.ndarray, hold: np.ndarray) -> np.ndarray:
+    return np.where(land, Action.LAND, np.where(hold, Action.HOLD, Action.NONE)).astype(np.int8)
+
+
+class MocapWatchdog:
+    """Staged response to stale mocap: pose older than ``hold_age_s`` -> HOLD, older than ``land_age_s`` -> LAND.
+
+    "Older than" is strict: at exactly a threshold nothing happens yet.  A NaN or
+    infinite age (never seen) counts as older than both.  Events: ``mocap_stale``
+    (hold begins), ``mocap_recovered`` (a fresh pose before the land threshold),
+    ``mocap_lost`` (land).
+    """
+
+    def __init__(self, names: Sequence[str], hold_age_s: float, land_age_s: float):
+        if not land_age_s > hold_age_s:
+            raise ValueError(f"land_age_s ({land_age_s}) must be more than hold_age_s ({hold_age_s})")
+        self.names = tuple(names)
+        self.hold_age_s, self.land_age_s = float(hold_age_s), float(land_age_s)
+        self._stale = np.zeros(len(self.names), dtype=bool)
+
+    def check(self, view: TickView) -> SafetyResponse:
+        ages = np.asarray(view.ages, dtype=float)
+        airborne = _airborne(view.states)
+        stale = airborne & ~(ages <= self.hold_age_s)
+        lost = airborne & ~(ages <= self.land_age_s)
+        events: list[Event] = []
+        for i in np.flatnonzero(stale & ~lost & ~self._stale):
+            events.append(Event(view.t, view.tick, "mocap_stale", (self.names[i],),
+                                f"pose {ages[i]:.3f} s old (> {self.hold_age_s:g} s): holding"))
+        for i in np.flatnonzero(lost):
+            events.append(Event(view.t, view.tick, "mocap_lost", (self.names[i],),
+                                f"pose {ages[i]:.3f} s old (> {self.land_age_s:g} s): landing"))
+        for i in np.flatnonzero(self._stale & airborne & ~stale):
+            events.append(Event(view.t, view.tick, "mocap_recovered", (self.names[i],),
+                                f"pose {ages[i]:.3f} s old: resuming"))
+        self._stale = stale
+        return SafetyResponse(_actions(lost, stale), tuple(events))
+
+
+class Geofence:
+    """Hold, then land, a drone outside the geofence or too close to a building.
+
+    Breach: outside :func:`geofence_box` of ``bounds`` and ``margin_m``, or (with
+    ``clearance``) closer than ``radii + building_margin_m`` to a building.  A
+    breach begins with HOLD (event ``geofence_hold``); still in breach
+    ``hold_s`` after it began (loop time, inclusive) the drone lands (event
+    ``geofence_land``); back inside before that, it resumes (``geofence_clear``).
+    """
+
+    def __init__(self, names: Sequence[str], radii: np.ndarray, bounds: np.ndarray, margin_m: float,
+                 clearance: ClearanceFn | None = None, building_margin_m: float = 0.0, hold_s: float = 0.5):
+        self.names = tuple(names)
+        self.radii = np.asarray(radii, dtype=float)
+        self.box = geofence_box(bounds, margin_m)
+        self.clearance = clearance
+        self.building_margin_m = float(building_margin_m)
+        self.hold_s = float(hold_s)
+        self._since = np.full(len(self.names), math.nan)   # loop time the current breach began
+        self._breach = np.zeros(len(self.names), dtype=bool)
+
+    def breaches(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(outside (N,), near_building (N,)) bool for ``positions`` (N, 3)."""
+        outside = ~inside_box(positions, self.box)
+        if self.clearance is None:
+            return outside, np.zeros_like(outside)
+        gaps = np.asarray(self.clearance(np.asarray(positions, dtype=float).reshape(-1, 3)), dtype=float)
+        return outside, ~(gaps >= self.radii + self.building_margin_m)
+
+    def check(self, view: TickView) -> SafetyResponse:
+        outside, near = self.breaches(view.positions)
+        breach = _airborne(view.states) & (outside | near)
+        begun = breach & np.isnan(self._since)
+        self._since = np.where(breach, np.where(begun, view.t, self._since), math.nan)
+        land = breach & (view.t - self._since >= self.hold_s - _TIME_EPS_S)
+        def where(i: int) -> str:
+            why = "outside the geofence" if outside[i] else "too close to a building"
+            return "{} at ({:.2f}, {:.2f}, {:.2f}) m".format(why, *view.positions[i])
+
+        events: list[Event] = []
+        for i in np.flatnonzero(begun & ~land):
+            events.append(Event(view.t, view.tick, "geofence_hold", (self.names[i],), f"{where(i)}: holding"))
+        for i in np.flatnonzero(land):
+            events.append(Event(view.t, view.tick, "geofence_land", (self.names[i],),
+                                f"{where(i)} for {view.t - self._since[i]:.2f} s: landing"))
+        for i in np.flatnonzero(self._breach & ~breach & _airborne(view.states)):
+            events.append(Event(view.t, view.tick, "geofence_clear", (self.names[i],), "back inside: resuming"))
+        self._breach = breach
+        return SafetyResponse(_actions(land, breach), tuple(events))
+
+
+class ProximityAlarm:
+    """Separation and clearance alarms: events only, when a drone comes too close (no action).
+
+    ``separation_alarm`` when two drones not yet landed come closer than
+    ``separation_m`` (centre distance); ``clearance_alarm`` when an airborne
+    drone comes within ``radii + clearance_margin_m`` of a building.
+    """
+
+    def __init__(self, names: Sequence[str], radii: np.ndarray, separation_m: float,
+                 clearance_margin_m: float, clearance: ClearanceFn | None = None):
+        self.names = tuple(names)
+        self.radii = np.asarray(radii, dtype=float)
+        self.separation_m = float(separation_m)
+        self.clearance_margin_m = float(clearance_margin_m)
+        self.clearance = clearance
+        n = len(self.names)
+        self._pairs = np.zeros((n, n), dtype=bool)
+        self._near = np.zeros(n, dtype=bool)
+
+    def check(self, view: TickView) -> SafetyResponse:
+        p = np.asarray(view.positions, dtype=float)
+        n = len(self.names)
+        up = np.asarray(view.states) != State.LANDED
+        distance = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
+        pairs = (distance < self.separation_m) & up[:, None] & up[None, :] & ~np.eye(n, dtype=bool)
+        events: list[Event] = []
+        for i, j in zip(*np.nonzero(np.triu(pairs & ~self._pairs, 1))):
+            events.append(Event(view.t, view.tick, "separation_alarm", (self.names[i], self.names[j]),
+                                f"{distance[i, j]:.3f} m apart (< {self.separation_m:g} m)"))
+        self._pairs = pairs
+        near = np.zeros(n, dtype=bool)
+        if self.clearance is not None:
+            gaps = np.asarray(self.clearance(p.reshape(-1, 3)), dtype=float)
+            near = _airborne(view.states) & (gaps < self.radii + self.clearance_margin_m)
+            for i in np.flatnonzero(near & ~self._near):
+                events.append(Event(view.t, view.tick, "clearance_alarm", (self.names[i],),
+                                    f"{gaps[i]:.3f} m from a building (< radius + {self.clearance_margin_m:g} m)"))
+        self._near = near
+        return SafetyResponse(np.zeros(n, dtype=np.int8), tuple(events))
+
+
+class LandSwitch:
+    """Lands every drone once :meth:`trigger` was called (any thread) or loop time reaches ``deadline_s``.
+
+    Event ``land_all`` (once) with the reason.
+    """
+
+    def __init__(self, names: Sequence[str], deadline_s: float | None = None):
+        self.names = tuple(names)
+        self.deadline_s = deadline_s
+        self._lock = threading.Lock()
+        self._reason: str | None = None
+        self._announced = False
+
+    def trigger(self, reason: str) -> None:
+        """Ask every drone to land at the next tick (the first reason is kept)."""
+        with self._lock:
+            if self._reason is None:
+                self._reason = reason
+
+    @property
+    def triggered(self) -> bool:
+        with self._lock:
+            return self._reason is not None
+
+    def check(self, view: TickView) -> SafetyResponse:
+        if self.deadline_s is not None and view.t >= self.deadline_s - _TIME_EPS_S:
+            self.trigger(f"flight time {self.deadline_s:g} s is over")
+        n = len(self.names)
+        if not self.triggered:
+            return SafetyResponse(np.zeros(n, dtype=np.int8))
+        return SafetyResponse(np.where(_airborne(view.states), Action.LAND, Action.NONE).astype(np.int8),
+                              self.announce(view.t, view.tick))
+
+    def announce(self, t: float, tick: int) -> tuple[Event, ...]:
+        """The ``land_all`` event if triggered and not yet announced (then never again), else ()."""
+        with self._lock:
+            reason = self._reason
+            if reason is None or self._announced:
+                return ()
+            self._announced = True
+        return (Event(t, tick, "land_all", self.names, f"{reason}: landing all"),)
+
+
+class TickClearance:
+    """Memoises a clearance function for one set of points, so monitors of one tick share a call.
+
+    ``clearance`` maps (m, 3) points to (m,) metres; calling this with the same
+    points (by value) as the last call returns the last answer.
+    """
+
+    def __init__(self, clearance: ClearanceFn):
+        self._clearance = clearance
+        self._points: np.ndarray | None = None
+        self._gaps: np.ndarray | None = None
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        points = np.asarray(points, dtype=float)
+        if self._points is None or self._points.shape != points.shape \
+                or not np.array_equal(self._points, points, equal_nan=True):
+            self._gaps = np.asarray(self._clearance(points), dtype=float)
+            self._points = points.copy()
+        return self._gaps.copy()
