@@ -496,8 +496,9 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
             except EmergencyStop as exc:
                 outcome = "emergency"
                 t, tick = recorder.ticks / scenario.guidance.rate_hz, recorder.ticks
-                # the first interrupt's land_all, if no tick ran since to record it
-                recorder.write_events([*switch.announce(t, tick), Event(t, tick, "emergency", names, str(exc))])
+                # the first interrupt's land_all, if no tick recorded it (the signal can cut a tick short)
+                pending = () if "land_all" in recorder.kinds() else switch.event(t, tick)
+                recorder.write_events([*pending, Event(t, tick, "emergency", names, str(exc))])
             except BaseException as exc:
                 sink.land_all()
                 recorder.write_events([Event(recorder.ticks / scenario.guidance.rate_hz, recorder.ticks,

@@ -343,11 +343,16 @@ class LandSwitch:
     def announce(self, t: float, tick: int) -> tuple[Event, ...]:
         """The ``land_all`` event if triggered and not yet announced (then never again), else ()."""
         with self._lock:
-            reason = self._reason
-            if reason is None or self._announced:
+            if self._reason is None or self._announced:
                 return ()
             self._announced = True
-        return (Event(t, tick, "land_all", self.names, f"{reason}: landing all"),)
+        return self.event(t, tick)
+
+    def event(self, t: float, tick: int) -> tuple[Event, ...]:
+        """The ``land_all`` event if triggered, announced or not, else ()."""
+        with self._lock:
+            reason = self._reason
+        return () if reason is None else (Event(t, tick, "land_all", self.names, f"{reason}: landing all"),)
 
 
 class TickClearance:

@@ -383,3 +383,15 @@ def test_mocap_poses_velocity_is_the_difference_of_distinct_samples():
     np.testing.assert_allclose(third.ages, [0.475], rtol=1e-9)
     np.testing.assert_array_equal(source.lost_for(0.4), [True])
     np.testing.assert_array_equal(source.lost_for(0.5), [False])
+
+
+def test_land_switch_event_is_available_after_announce_for_a_cut_short_tick():
+    switch = LandSwitch(["red", "blue"])
+    assert switch.event(0.0, 0) == ()
+    switch.trigger("SIGINT received")
+    first = switch.announce(0.5, 20)
+    assert [e.kind for e in first] == ["land_all"] and switch.announce(0.525, 21) == ()
+    # the emergency path re-creates the event when the tick that announced it was never recorded
+    again = switch.event(0.55, 22)
+    assert [(e.kind, e.drones, e.detail) for e in again] == [("land_all", ("red", "blue"),
+                                                              "SIGINT received: landing all")]
