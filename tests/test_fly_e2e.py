@@ -146,6 +146,14 @@ def test_shipped_twin_full_rehearsal_arena_cli_and_fly_cli(tmp_path):
         started = time.monotonic()
         flown = fly(TWIN, tmp_path, timeout_s=150)
         wall_s = time.monotonic() - started
+        # fly counts a drone landed 0.1 m above the floor; the fakes touch down a moment later
+        touched = {f"{d.name}: landing -> landed" for d in scenario.drones}
+        deadline = time.monotonic() + 5.0
+        while touched - {t for t in touched if any(t in line for line in seen)} and time.monotonic() < deadline:
+            try:
+                seen.append(lines.get(timeout=0.1))
+            except queue.Empty:
+                pass
     finally:
         arena.send_signal(signal.SIGINT)
         arena.wait(timeout=20)
