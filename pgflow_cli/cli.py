@@ -696,5 +696,83 @@ def arena(
         typer.echo("arena closed: " + ", ".join(f"{name} {mode}" for name, mode in virtual.modes().items()))
 
 
+#: Columns of the bench tables when printed to a file or a pipe.
+_BENCH_WIDTH = 100
+
+
+def _bench_tables(report) -> list:
+    """Rich renderables of a bench report: the machine, the drones x buildings cases, the scale mode."""
+    from rich import box
+    from rich.table import Table
+
+    style = dict(title_justify="left", box=box.SIMPLE_HEAD, caption_justify="left", pad_edge=False,
+                 padding=(0, 1), collapse_padding=True)
+    machine = (f"machine: GEMM {report.gemm_size}³ {report.gemm_f32_gflops:.0f} GFLOP/s float32, "
+               f"{report.gemm_f64_gflops:.0f} GFLOP/s float64" + (" (quick run)" if report.quick else ""))
+    cases = Table(title="one guidance step, coupled solve vs the paper's algorithm as written", **style,
+                  caption="ms, p95: median and 95th percentile of one step (every drone's command); ref: the "
+                          "reference's step (~: scaled from its first drones); max°: largest angle between the "
+                          "two methods' commands; kept: A⁻ᵀ entries kept by the compression; GEMM: the "
+                          "machine's float32 GFLOP/s at the solve's shape (drones, panels) @ (panels, panels); "
+                          "step: 2 N n² / median, GFLOP/s" + "".join("\n" + note for note in report.notes))
+    for column in ("drones", "bldgs", "panels", "ms", "p95", "ref ms", "speed", "max°", "kept", "GEMM", "step"):
+        cases.add_column(column, justify="right")
+    for r in report.cases:
+        partial = r.reference_drones < r.drones
+        cases.add_row(str(r.drones), str(r.buildings), str(r.panels), f"{1e3 * r.median_s:.2f}",
+                      f"{1e3 * r.p95_s:.2f}", ("~" if partial else "") + f"{1e3 * r.reference_s:.0f}",
+                      f"{r.speedup:.0f}x", f"{r.max_angle_deg:.1e}", f"{100 * r.kept_fraction:.0f}%",
+                      f"{r.gemm_gflops:.0f}", f"{r.step_gflops:.0f}")
+    tables = [machine, cases]
+    if report.scale:
+        scale = Table(title="scale mode step", **style,
+                      caption="clusters of close buildings solved alone; each drone coupled to the clusters near "
+                              "it or its goal, the others as dipoles")
+        for column in ("drones", "bldgs", "panels", "ms", "p95", "rate Hz"):
+            scale.add_column(column, justify="right")
+        for r in report.scale:
+            scale.add_row(str(r.drones), str(r.buildings), str(r.panels), f"{1e3 * r.median_s:.1f}",
+                          f"{1e3 * r.p95_s:.1f}", f"{r.rate_hz:.1f}")
+        tables.append(scale)
+    if report.scale_errors:
+        errors = Table(title="scale mode vs coupled solve", **style,
+                       caption="max°, mean°: the angle between the two commands, over every drone of the scene")
+        for column in ("drones", "bldgs", "panels", "max°", "mean°"):
+            errors.add_column(column, justify="right")
+        for r in report.scale_errors:
+            errors.add_row(str(r.drones), str(r.buildings), str(r.panels), f"{r.max_angle_deg:.3f}",
+                           f"{r.mean_angle_deg:.3f}")
+        tables.append(errors)
+    return tables
+
+
+@app.command()
+def bench(
+    quick: bool = typer.Option(False, "--quick", help="fewer repeats and a small reference budget: under a minute"),
+    json_out: bool = typer.Option(False, "--json", help="print the results as one JSON object instead of tables"),
+) -> None:
+    """Time one guidance step for 1-100 drones among 1-10 buildings against the paper's algorithm, and the scale mode.
+
+    Scenes are generated from a fixed seed; the full run takes a few minutes.
+    """
+    import json
+
+    from rich.console import Console
+
+    from pgflow_cli.bench import run_bench
+
+    errors = Console(stderr=True)
+    with errors.status("bench") as status:
+        report = run_bench(quick=quick, progress=lambda message: status.update(f"bench: {message}"))
+    if json_out:
+        typer.echo(json.dumps(report.as_dict(), indent=2))
+        return
+    console = Console()
+    if not console.is_terminal:
+        console = Console(width=max(console.width, _BENCH_WIDTH))     # files and pipes: the tables unwrapped
+    for table in _bench_tables(report):
+        console.print(table)
+
+
 def main() -> None:
     app()

@@ -25,16 +25,39 @@ straight away from the goal, a uniform sideways onset (to the left of the
 goal direction, horizontal) is blended in. It is itself a potential-flow
 onset with its own building response, so the tie-break never steers into a
 building, and it depends only on the inputs: same inputs, same command.
+
+The buildings' response is the dominant cost of a step. ``guidance.solver``
+picks how it is computed (the physics is the same):
+
+- ``exact``: A assembled with the exact panel kernel everywhere, A^-T dense
+  (float64 by default), the flow at each vehicle by the exact kernel: the
+  paper's algorithm batched, equal to it to round-off;
+- ``coupled``: every building coupled with every other; A^-T compressed
+  (dense blocks per body, low-rank blocks between bodies, float32), the
+  right-hand sides and the flow at the vehicles as float32 matrix products
+  with three Gauss points per panel (exact kernel close to a panel): within
+  0.01 degree of exact;
+- ``scale``: buildings closer than guidance.cluster_gap form a cluster,
+  each cluster solved alone (a coupled solve of its own), and each vehicle
+  coupled only to the clusters within guidance.scale_radius: for scenes of
+  many buildings, where a full solve would be too large;
+- ``auto``: exact for small scenes, scale for very large ones, coupled between.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from typing import TYPE_CHECKING
 
 import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
 
-from pgflow_cli.flow import PanelSolver, ground_images, point_source_normal_influence, point_source_velocity
+from pgflow_cli.flow import (FAR_FIELD_FACTOR, PanelSolver, Panels, ground_faces, ground_images,
+                             point_source_normal_influence)
+from pgflow_cli.flow.batched import (SINGLE, CompressedInverse, NearPairs, PanelField, PointInfluence, body_labels,
+                                     panel_blocks)
 from pgflow_cli.scenario import Drone, GuidanceConfig
 
 if TYPE_CHECKING:
@@ -55,16 +78,23 @@ _EAST = np.array([1.0, 0.0, 0.0])
 #: "left": the tie-break then pushes east.
 _VERTICAL_SINE = 1e-3
 
+#: Point elements closer than this to a point (squared, m^2: 1 micrometre)
+#: count as at it: it gets nothing from them.
+_COINCIDENT_SQ = 1e-12
 
-def _merge_duplicates(sources: np.ndarray, strengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Coincident point elements as one: sources (s, 3), strengths (N, s) -> (u, 3), (N, u)."""
-    unique, index = np.unique(sources, axis=0, return_inverse=True)
-    if len(unique) == len(sources):
-        return sources, strengths
-    merged = np.zeros((len(strengths), len(unique)))
-    for_each = np.broadcast_to(index.reshape(-1), strengths.shape)
-    np.add.at(merged, (np.arange(len(strengths))[:, None], for_each), strengths)
-    return unique, merged
+#: In the scale mode a vehicle farther than this many panel radii from a
+#: cluster's box sees its panels as point sources at their centroids (1.3 %
+#: per panel at the switch; measured: the largest scale-mode error on the
+#: 200 x 20 bench scene stays 0.37 degree, as with 10 radii, 10 % faster).
+SCALE_FAR_FACTOR = 6.0
+
+#: Squared separations from a matrix product carry about this many units of
+#: round-off of the largest |x|^2 (a few additions of terms of that size).
+_ROUND_OFF_ULPS = 8
+
+#: Vehicle rows per chunk of the vehicle-vehicle interactions: (rows, N)
+#: float64 temporaries of 256 kB at N = 1000, which stay in a core's cache.
+_VEHICLE_CHUNK_ELEMENTS = 1 << 15
 
 
 def standoff(scenario: "Scenario") -> float:
@@ -84,19 +114,400 @@ def _surface_guard(triangles: np.ndarray, bodies) -> "ClearanceField":
     return ClearanceField(bodies)
 
 
+def _body_boxes(triangles: np.ndarray) -> np.ndarray:
+    """(b, 2, 3) axis-aligned bounding boxes (low, high) of the bodies (connected parts) of triangles (n, 3, 3)."""
+    labels = np.repeat(body_labels(triangles), 3)
+    corners = triangles.reshape(-1, 3)
+    low = np.full((labels.max() + 1, 3), np.inf)
+    high = np.full((labels.max() + 1, 3), -np.inf)
+    np.minimum.at(low, labels, corners)
+    np.maximum.at(high, labels, corners)
+    return np.stack([low, high], axis=1)
+
+
+def _box_distance(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(m, b) distance from points (m, 3) to boxes (b, 2, 3), 0 inside, m."""
+    dist_sq = np.zeros((len(points), len(boxes)))
+    for d in range(3):
+        gap = np.maximum(boxes[None, :, 0, d] - points[:, None, d], points[:, None, d] - boxes[None, :, 1, d])
+        np.maximum(gap, 0.0, out=gap)
+        gap *= gap
+        dist_sq += gap
+    return np.sqrt(dist_sq)
+
+
+def _point_flow_each(x: np.ndarray, sources: np.ndarray, strengths: np.ndarray) -> np.ndarray:
+    """(N, 3): at each x_k, only source k (N, 3) of strength strengths[k]; nothing within 1 micrometre."""
+    delta = x - sources
+    dist_sq = np.einsum("kd,kd->k", delta, delta)
+    far = dist_sq > _COINCIDENT_SQ
+    scale = np.where(far, strengths, 0.0) / (_FOUR_PI * np.where(far, dist_sq, 1.0) ** 1.5)
+    return scale[:, None] * delta
+
+
+class _Onsets:
+    """One step's point elements: goal sink strengths q (N,), vehicle source strengths (N, N) or None.
+
+    Vehicle k sees its goal g_k as a sink of strength q_k = -target_strength d_k^3
+    (and its image if guidance.mirror_goals with the ground) and every other
+    vehicle j as a source of strength vehicles[k, j] (and its image with the
+    ground) at sources[j]; vehicle_flow (N, 3) is the flow of those sources at
+    each vehicle. ``dtype`` of the pairwise arrays (the strengths among them).
+    """
+
+    def __init__(self, x: np.ndarray, g: np.ndarray, config: GuidanceConfig, radii: np.ndarray | None,
+                 dtype: type = np.float64):
+        self.x, self.g = x, g
+        self.q = -config.target_strength * np.linalg.norm(x - g, axis=1) ** 3
+        self.vehicles = None
+        self.sources = x                                                # the vehicles acting as sources
+        self._vehicles32 = None
+        self.vehicle_flow = np.zeros_like(x)
+        if radii is not None and len(x):
+            self._interact(config, radii, dtype)
+        elif radii is not None:
+            self.vehicles = np.zeros((0, 0), dtype=dtype)
+
+    def _interact(self, config: GuidanceConfig, radii: np.ndarray, dtype: type) -> None:
+        """Strengths (Eq. 8, capped at contact) and their flow, in row chunks that stay in cache.
+
+        Separations come from one matrix product in horizontally centred
+        coordinates, |x_k - x_j|^2 = (x_k, |x_k|^2, 1) . (-2 x_j, 1, |x_j|^2);
+        the ground image x_j' = (x_j, y_j, -z_j) of a source is at
+        |x_k - x_j'|^2 = |x_k - x_j|^2 + 4 z_k z_j. A vehicle within 1
+        micrometre of a source (or within that product's round-off, about
+        1 cm in float32 across a 30 m scene) gets nothing from it. ``dtype`` is
+        that of the pairwise arrays (float32 halves their memory traffic for
+        thousands of vehicles).
+        """
+        n = len(self.x)
+        xc = self.x - np.append(self.x[:, :2].mean(axis=0), 0.0)
+        sq = np.einsum("kd,kd->k", xc, xc)
+        rows_lifted = np.column_stack([xc, sq, np.ones(n)]).astype(dtype)
+        columns = np.column_stack([-2.0 * xc, np.ones(n), sq]).T.astype(dtype)
+        z = self.x[:, 2].astype(dtype)
+        positions = xc.astype(dtype)
+        sources = [(positions, None)] + ([(ground_images(xc).astype(dtype), 4.0 * z)] if config.ground else [])
+        # the product's round-off in |x_k - x_j|^2 grows with |x|^2: below it two vehicles count as coincident
+        coincident_sq = max(_COINCIDENT_SQ, _ROUND_OFF_ULPS * float(np.finfo(dtype).eps) * float(sq.max()))
+        equal = bool(np.all(radii == radii[0]))
+        contact_sq = dtype((2.0 * radii[0]) ** 2) if equal else None
+        strength_scale = dtype(config.vehicle_strength)
+        self.vehicles = np.empty((n, n), dtype=dtype)
+        flow = np.zeros((n, 3))
+        step = max(1, _VEHICLE_CHUNK_ELEMENTS // max(n, 1))
+        for start in range(0, n, step):
+            rows = slice(start, min(start + step, n))
+            separation_sq = rows_lifted[rows] @ columns
+            np.maximum(separation_sq, 0.0, out=separation_sq)
+            if not equal:
+                contact = radii[rows, None] + radii[None, :]
+                contact_sq = (contact * contact).astype(dtype)
+            cube = np.maximum(separation_sq, contact_sq)
+            cube *= np.sqrt(cube)
+            strength = np.divide(strength_scale, cube, out=self.vehicles[rows])   # / max(d, contact)^3
+            strength[np.arange(rows.stop - rows.start), np.arange(rows.start, rows.stop)] = 0.0  # not its own
+            for position, lift in sources:
+                dist_sq = separation_sq if lift is None else separation_sq + lift[rows, None] * z[None, :]
+                cube = np.sqrt(dist_sq)
+                cube *= dist_sq
+                weight = np.divide(strength, cube, out=np.zeros_like(cube), where=dist_sq > coincident_sq)
+                flow[rows] += positions[rows] * weight.sum(axis=1, dtype=float)[:, None] - weight @ position
+        self.vehicle_flow = flow / _FOUR_PI
+        if dtype is SINGLE:
+            self._vehicles32 = self.vehicles
+
+    def take(self, index: np.ndarray, sources: np.ndarray) -> "_Onsets":
+        """The onsets of the vehicles ``index`` with only the vehicles ``sources`` as sources (float32 strengths)."""
+        part = object.__new__(_Onsets)
+        part.x, part.g, part.q = self.x[index], self.g[index], self.q[index]
+        part.sources, part.vehicles = self.x[sources], None
+        if self.vehicles is not None:
+            if self._vehicles32 is None:
+                self._vehicles32 = self.vehicles.astype(SINGLE)
+            part.vehicles = self._vehicles32.take(index, axis=0).take(sources, axis=1)
+        return part
+
+    def shared_goals(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(unique goals (u, 3), index (N,)) when lone vehicles share fewer goals than there are vehicles."""
+        if self.vehicles is not None:
+            return None
+        unique, index = np.unique(self.g, axis=0, return_inverse=True)
+        return (unique, index.reshape(-1)) if len(unique) < len(self.g) else None
+
+
+# ------------------------------------------------------------------ solvers
+
+class _ExactResponse:
+    """The buildings' response by the exact kernel everywhere and a dense A^-T (``dtype``)."""
+
+    method = "exact"
+
+    def __init__(self, triangles: np.ndarray, config: GuidanceConfig, dtype: type):
+        self.config = config
+        self.solver = PanelSolver(triangles, ground=config.ground, far_factor=None)
+        freestream = np.array(config.freestream, dtype=float)
+        self._freestream_rhs = -(self.solver.normals @ freestream)
+        self._freestream_sigma = self.solver.solve_rhs(self._freestream_rhs)
+        uniform = np.zeros((2, len(self.solver), 3))
+        uniform[0, :, 0] = uniform[1, :, 1] = 1.0
+        self._lateral_sigma = self.solver.solve(uniform)                            # (2, n) east, north
+        self._inverse_t = self.solver.inverse_transpose().astype(dtype, copy=False)
+        self.entries = self._inverse_t.size
+
+    def _solve(self, rhs: np.ndarray) -> np.ndarray:
+        return (rhs.astype(self._inverse_t.dtype, copy=False) @ self._inverse_t).astype(float, copy=False)
+
+    def _influence(self, sources: np.ndarray, mirror: bool) -> np.ndarray:
+        """(s, n) normal velocity at the centroids of unit sources (and their images if ``mirror``)."""
+        return point_source_normal_influence(self.solver.centroids, self.solver.normals, sources, mirror_z=mirror).T
+
+    def flow(self, onsets: _Onsets) -> np.ndarray:
+        """(N, 3) velocity the buildings induce at each vehicle in response to its own onset, m/s."""
+        mirror_goals = self.config.ground and self.config.mirror_goals
+        shared = onsets.shared_goals()
+        if shared is not None:
+            unique, index = shared
+            unit = self._solve(self._influence(unique, mirror_goals))               # (u, n)
+            sigma = self._freestream_sigma - onsets.q[:, None] * unit[index]
+        else:
+            rhs = self._freestream_rhs - onsets.q[:, None] * self._influence(onsets.g, mirror_goals)
+            if onsets.vehicles is not None:
+                rhs -= onsets.vehicles @ self._influence(onsets.sources, self.config.ground)
+            sigma = self._solve(rhs)
+        return self.solver.velocity(onsets.x, sigma)
+
+    def lateral(self, x: np.ndarray, lateral: np.ndarray) -> np.ndarray:
+        """(m, 3) velocity the buildings induce at x (m, 3) for unit uniform onsets along lateral (m, 3)."""
+        return self.solver.velocity(x, lateral[:, :2] @ self._lateral_sigma)
+
+
+class _CoupledResponse:
+    """Every building coupled: compressed float32 A^-T, float32 right-hand sides and flow (flow.batched)."""
+
+    method = "coupled"
+
+    def __init__(self, triangles: np.ndarray, config: GuidanceConfig, far_factor: float = FAR_FIELD_FACTOR):
+        self.config = config
+        self.solver = PanelSolver(triangles, ground=config.ground)
+        solver = self.solver
+        self.inverse = CompressedInverse(solver.inverse_transpose(), panel_blocks(solver.triangles))
+        self.entries = self.inverse.stored
+        order = self.inverse.order                                           # everything below in block order
+        panels = solver.panels.take(order)
+        self.origin = np.append(solver.centroids[:, :2].mean(axis=0), 0.0)    # z = 0 keeps images exact mirrors
+        self._influence = PointInfluence(panels.centroids, panels.normals, self.origin)
+        self.field = PanelField(panels, config.ground, self.origin, far_factor)
+        freestream = np.array(config.freestream, dtype=float)
+        self._freestream_sigma = solver.solve_rhs(-(solver.normals @ freestream))[order].astype(SINGLE)
+        uniform = np.zeros((3, len(solver), 3))
+        uniform[0, :, 0] = uniform[1, :, 1] = uniform[2, :, 2] = 1.0
+        response = solver.solve(uniform)                                           # (3, n) east, north, up
+        self.lateral_sigma = response[:2, order].astype(SINGLE)
+        # far away the buildings answer a uniform onset u as a dipole p = u @ polarizability (3, 3), at
+        # the base centre with the ground images (whose vertical moments cancel theirs)
+        low, high = solver.triangles.reshape(-1, 3).min(axis=0), solver.triangles.reshape(-1, 3).max(axis=0)
+        self.centre = (low + high) / 2.0
+        self.base = np.array([self.centre[0], self.centre[1], 0.0]) if config.ground else self.centre
+        arms = solver.centroids - self.base
+        if config.ground:
+            arms = arms + ground_images(solver.centroids) - self.base
+        self.polarizability = (response * solver.areas) @ arms
+        log.debug("coupled solve: %d panels in %d blocks, %.0f %% of A^-T stored", len(solver),
+                  len(self.inverse.bounds) - 1, 100.0 * self.inverse.stored / len(solver) ** 2)
+
+    def _unit_influence(self, points: np.ndarray, mirror: bool) -> np.ndarray:
+        """(m, n) float32 normal velocity at the centroids of unit sources at points (m, 3) (plus images)."""
+        if not mirror:
+            return self._influence(points)
+        both = self._influence(np.concatenate([points, ground_images(points)]))
+        return np.add(both[:len(points)], both[len(points):], out=both[:len(points)])
+
+    def sigma(self, onsets: _Onsets) -> np.ndarray:
+        """(N, n) float32 densities, in block order, answering each vehicle's own onset."""
+        cfg = self.config
+        mirror_goals = cfg.ground and cfg.mirror_goals
+        shared = onsets.shared_goals()
+        if shared is not None:
+            unique, index = shared
+            unit = self.inverse.apply(self._unit_influence(unique, mirror_goals))   # (u, n)
+            sigma = unit[index]
+            sigma *= (-onsets.q).astype(SINGLE)[:, None]
+        else:
+            n, m = len(onsets.x), len(onsets.sources)
+            if onsets.vehicles is None:
+                rhs = self._unit_influence(onsets.g, mirror_goals)
+            else:
+                # goals and vehicle sources (and images) in one pass
+                sets = [onsets.g] + ([ground_images(onsets.g)] if mirror_goals else []) + [onsets.sources] + (
+                    [ground_images(onsets.sources)] if cfg.ground else [])
+                unit = self._influence(np.concatenate(sets))
+                rhs = unit[:n]
+                if mirror_goals:
+                    rhs += unit[n:2 * n]
+                vehicles = unit[(2 if mirror_goals else 1) * n:]
+                if cfg.ground:
+                    vehicles = np.add(vehicles[:m], vehicles[m:], out=vehicles[:m])
+            rhs *= (-onsets.q).astype(SINGLE)[:, None]
+            if onsets.vehicles is not None:
+                rhs -= onsets.vehicles.astype(SINGLE, copy=False) @ vehicles
+            sigma = self.inverse.apply(rhs)
+        sigma += self._freestream_sigma
+        return sigma
+
+    def flow(self, onsets: _Onsets) -> np.ndarray:
+        """(N, 3) velocity the buildings induce at each vehicle in response to its own onset, m/s."""
+        return self.field.velocity(onsets.x, self.sigma(onsets))
+
+    def lateral(self, x: np.ndarray, lateral: np.ndarray) -> np.ndarray:
+        """(m, 3) velocity the buildings induce at x (m, 3) for unit uniform onsets along lateral (m, 3)."""
+        return self.field.velocity(x, lateral[:, :2].astype(SINGLE) @ self.lateral_sigma)
+
+
+class _ScaleResponse:
+    """Clusters of close buildings, each solved alone; each vehicle coupled to the clusters within a radius.
+
+    Bodies (connected parts of the triangles) whose bounding boxes are
+    closer than guidance.cluster_gap form one cluster (transitively). A
+    vehicle is coupled to a cluster when it is within guidance.scale_radius
+    of the cluster's bounding box; the cluster's densities then answer that
+    vehicle's goal and the sources of the other vehicles coupled to it.
+    """
+
+    method = "scale"
+
+    def __init__(self, triangles: np.ndarray, config: GuidanceConfig):
+        self.config = config
+        self.solver = None
+        labels = body_labels(triangles)
+        boxes = _body_boxes(triangles)
+        gap = np.linalg.norm(np.maximum(np.maximum(boxes[None, :, 0] - boxes[:, None, 1],
+                                                   boxes[:, None, 0] - boxes[None, :, 1]), 0.0), axis=2)
+        _, cluster_of_body = scipy.sparse.csgraph.connected_components(
+            scipy.sparse.csr_matrix(gap < config.cluster_gap), directed=False)
+        cluster = cluster_of_body[labels]
+        self.clusters = []
+        self.boxes = np.empty((cluster.max() + 1, 2, 3))
+        for c in range(cluster.max() + 1):
+            part = triangles[cluster == c]
+            self.clusters.append(_CoupledResponse(part, config, SCALE_FAR_FACTOR))
+            self.boxes[c] = part.reshape(-1, 3).min(axis=0), part.reshape(-1, 3).max(axis=0)
+        self.entries = sum(c.entries for c in self.clusters)
+        self._freestream = np.array(config.freestream, dtype=float)
+        self._centres = np.array([c.centre for c in self.clusters])
+        self._bases = np.array([c.base for c in self.clusters])
+        self._polarizability = np.array([c.polarizability for c in self.clusters])
+        self._sources = Panels.from_triangles(np.concatenate([c.field.sources.vertices for c in self.clusters]))
+        self._offsets = np.concatenate([[0], np.cumsum([len(c.field.sources) for c in self.clusters])])
+        log.debug("scale mode: %d bodies in %d clusters, largest %d panels", len(boxes), len(self.clusters),
+                  max(len(c.solver) for c in self.clusters))
+
+    def _induced(self, x: np.ndarray, distance: np.ndarray, coupled: np.ndarray, densities) -> np.ndarray:
+        """(m, 3) velocity at x (m, 3) of every cluster c's densities(c, index) for its coupled points x[index].
+
+        distance (m, clusters) from each point to each cluster's box; vehicles
+        beyond a cluster's far-field distance (SCALE_FAR_FACTOR) see its panels as
+        point sources at their centroids, the others as Gauss points, with
+        the exact kernel for the closest pairs (corrected for all clusters at once).
+        """
+        out = np.zeros((len(x), 3))
+        near = []
+        for c in np.nonzero(coupled.any(axis=0))[0]:
+            index = np.nonzero(coupled[:, c])[0]
+            cluster = self.clusters[c]
+            sigma = densities(c, index)
+            far = distance[index, c] > cluster.field.far_distance
+            for part, is_far in ((np.nonzero(~far)[0], False), (np.nonzero(far)[0], True)):
+                if len(part):
+                    velocity, pairs = cluster.field.velocity_apart(x[index[part]], sigma[part], far=is_far)
+                    out[index[part]] += velocity
+                    near.append((pairs, index[part], self._offsets[c]))
+        pairs = NearPairs.join(near, self._sources)
+        if len(pairs.rows):
+            out += pairs.correction(len(x))
+        return out
+
+    def flow(self, onsets: _Onsets) -> np.ndarray:
+        """(N, 3) velocity the clusters induce at each vehicle in response to its own onset, m/s.
+
+        A vehicle is coupled to the clusters within scale_radius of it or within
+        goal_radius of its goal (a building by the goal answers the goal's strong
+        sink); every other cluster answers as a dipole to the onset at its centre
+        of the free stream and the vehicle's goal (:meth:`_far_flow`).
+        """
+        radius = self.config.scale_radius
+        distance = _box_distance(onsets.x, self.boxes)
+        close = distance < radius
+        coupled = close | (_box_distance(onsets.g, self.boxes) < self.config.goal_radius)
+
+        def densities(c: int, index: np.ndarray) -> np.ndarray:
+            # the vehicles within scale_radius act on the cluster as sources
+            return self.clusters[c].sigma(onsets.take(index, np.nonzero(close[:, c])[0]))
+
+        near = self._induced(onsets.x, distance, coupled, densities)
+        return near + self._far_flow(onsets, ~coupled)
+
+    def _far_flow(self, onsets: _Onsets, far: np.ndarray) -> np.ndarray:
+        """(N, 3) dipole flow of the clusters far (N, clusters) from each vehicle, answering its goal and the stream.
+
+        Component by component on (N, clusters) arrays.
+        """
+        cfg = self.config
+        goals = [onsets.g] + ([ground_images(onsets.g)] if cfg.ground and cfg.mirror_goals else [])
+        onset = [np.full(far.shape, self._freestream[d]) for d in range(3)]
+        for goal in goals:
+            to_centre = [self._centres[None, :, d] - goal[:, d, None] for d in range(3)]
+            scale = to_centre[0] ** 2 + to_centre[1] ** 2 + to_centre[2] ** 2
+            scale *= np.sqrt(scale)
+            np.divide((onsets.q / _FOUR_PI)[:, None], scale, out=scale)
+            for d in range(3):
+                onset[d] += scale * to_centre[d]
+        p = self._polarizability
+        moment = [onset[0] * p[:, 0, d] + onset[1] * p[:, 1, d] + onset[2] * p[:, 2, d] for d in range(3)]
+        arm = [onsets.x[:, d, None] - self._bases[None, :, d] for d in range(3)]
+        arm_sq = arm[0] ** 2 + arm[1] ** 2 + arm[2] ** 2
+        # the field of a dipole p at distance r: (3 (p . r) r / r^2 - p) / (4 pi r^3)
+        inverse_cube = np.where(far, 1.0 / (_FOUR_PI * arm_sq * np.sqrt(arm_sq)), 0.0)
+        along = (moment[0] * arm[0] + moment[1] * arm[1] + moment[2] * arm[2]) / arm_sq
+        along *= 3.0
+        along *= inverse_cube
+        return np.column_stack([(along * arm[d] - inverse_cube * moment[d]).sum(axis=1) for d in range(3)])
+
+    def lateral(self, x: np.ndarray, lateral: np.ndarray) -> np.ndarray:
+        """(m, 3) velocity the coupled clusters induce at x (m, 3) for unit uniform onsets along lateral (m, 3)."""
+        distance = _box_distance(x, self.boxes)
+        along = lateral[:, :2].astype(SINGLE)
+        return self._induced(x, distance, distance < self.config.scale_radius,
+                             lambda c, index: along[index] @ self.clusters[c].lateral_sigma)
+
+
+def _method(config: GuidanceConfig, panels: int) -> str:
+    """The solver guidance.solver asks for, ``auto`` resolved by the panel count."""
+    if config.solver != "auto":
+        return config.solver
+    if panels <= config.exact_panels:
+        return "exact"
+    return "scale" if panels > config.scale_panels else "coupled"
+
+
 class Guidance:
     """The PGFlow guidance law for a static set of buildings.
 
     triangles : (n, 3, 3) float, every building's panels in world ENU, m
         (watertight, outward meshes; empty for free space)
-    config : the scenario's ``guidance:`` block
+    config : the scenario's ``guidance:`` block (``solver`` picks the solver)
     drone_radii : (N,) float, each vehicle's collision radius (m), in the
         order of the positions given to :meth:`flow`; None: every vehicle
         has the default Drone radius. Vehicle-vehicle strengths (Eq. 8) are
         capped at contact (distance = sum of the radii).
-    dtype : float type of the per-step solve (sigma = RHS A^-T). float64 is
-        exact to round-off; float32 halves the memory traffic of that product,
-        the dominant cost per step, for a relative error of order 1e-6.
+    dtype : float type of the exact solver's per-step product sigma = RHS A^-T
+        (float64: exact to round-off; float32: half the memory traffic, a
+        relative error of order 1e-6). The coupled and scale solvers use float32.
+    bodies : the closed meshes of the buildings, for the surface guard
+        (rebuilt from the triangles if not given).
+
+    Attributes: method (the solver in use: "exact", "coupled" or "scale"),
+    solver (the PanelSolver of all panels; None in the scale mode).
     """
 
     def __init__(self, triangles: np.ndarray, config: GuidanceConfig = GuidanceConfig(),
@@ -111,21 +522,27 @@ class Guidance:
         if self._radii is not None and np.any(~(self._radii > 0.0)):
             raise ValueError("drone radii must be positive")
         tri = np.asarray(triangles, dtype=float).reshape(-1, 3, 3)
-        self.solver = PanelSolver(tri, ground=config.ground) if len(tri) else None
-        if self.solver is not None:
-            normals = self.solver.normals
-            self._freestream_rhs = -(normals @ self._freestream)                    # (n,)
-            # the building response to unit uniform flows east and north (the tie-break onsets)
-            uniform = np.zeros((2, len(self.solver), 3))
-            uniform[0, :, 0] = uniform[1, :, 1] = 1.0
-            self._lateral_sigma = self.solver.solve(uniform)                        # (2, n)
-            self._inverse_t = self.solver.inverse_transpose().astype(dtype, copy=False)  # sigma = rhs A^-T
-            self._freestream_sigma = self.solver.solve_rhs(self._freestream_rhs)
+        panels = tri[~ground_faces(tri)] if config.ground else tri
+        if len(tri) and not len(panels):
+            raise ValueError("every triangle lies on the ground (z = 0)")
+        self._triangles = panels
+        self.method = _method(config, len(panels)) if len(panels) else "exact"
+        self._response = None
+        if len(panels):
+            if self.method == "exact":
+                self._response = _ExactResponse(tri, config, dtype)
+            elif self.method == "coupled":
+                self._response = _CoupledResponse(tri, config)
+            else:
+                self._response = _ScaleResponse(tri, config)
+        self.solver = None if self._response is None else self._response.solver
         self._cos_stall = np.cos(np.radians(config.stall_angle_deg))
+        self._blas = None
         # the surface guard: centroid collocation leaks a little between collocation points, and a
         # drone that lags its command can cross a body's surface, inside which the flow is meaningless
         self._guard = _surface_guard(tri, bodies) if len(tri) else None
-        log.debug("guidance: %d panels, ground %s", 0 if self.solver is None else len(self.solver),
+        self._guard_boxes = _body_boxes(tri) if len(tri) else None
+        log.debug("guidance: %d panels, %s solver, ground %s", len(panels), self.method,
                   "on" if config.ground else "off")
 
     @classmethod
@@ -142,7 +559,12 @@ class Guidance:
     @property
     def triangles(self) -> np.ndarray:
         """(n, 3, 3) float: the building panels solved for (images and ground faces excluded), m."""
-        return np.zeros((0, 3, 3)) if self.solver is None else self.solver.triangles
+        return self._triangles
+
+    @property
+    def inverse_entries(self) -> int:
+        """How many numbers of A^-T (dense, or its compressed blocks) each vehicle's right-hand side meets per step."""
+        return 0 if self._response is None else self._response.entries
 
     # ------------------------------------------------------------------ flow
 
@@ -155,48 +577,22 @@ class Guidance:
             raise ValueError(f"{len(x)} positions for {len(self._radii)} drone radii")
         return x, g
 
-    def _elements(self, x: np.ndarray, g: np.ndarray, interact: bool) -> tuple[np.ndarray, np.ndarray]:
-        """Every vehicle's point elements: sources (s, 3) and strengths (N, s), images included.
+    def _onsets(self, x: np.ndarray, g: np.ndarray, interact: bool) -> _Onsets:
+        radii = None
+        if interact:
+            radii = np.full(len(x), Drone.model_fields["radius"].default) if self._radii is None else self._radii
+        # thousands of vehicles in the scale mode: the pairwise arrays in float32
+        return _Onsets(x, g, self.config, radii, SINGLE if self.method == "scale" else np.float64)
 
-        The sources are the goals, the vehicles (if they interact) and, with
-        the ground on, the vehicles' images (and the goals' if guidance.mirror_goals).
-        """
-        cfg = self.config
-        n = len(x)
-        goal_distance = np.linalg.norm(x - g, axis=1)
-        goal = np.diag(-cfg.target_strength * goal_distance ** 3)
-        images = cfg.ground and cfg.mirror_goals
-        if not interact:
-            return (np.concatenate([g, ground_images(g)]) if images else g,
-                    np.concatenate([goal, goal], axis=1) if images else goal)
-        radii = (np.full(n, Drone.model_fields["radius"].default) if self._radii is None else self._radii)
-        separation = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=2)
-        contact = radii[:, None] + radii[None, :]
-        vehicle = cfg.vehicle_strength / np.maximum(separation, contact) ** 3
-        np.fill_diagonal(vehicle, 0.0)                                 # its own source is not in its flow
-        sources, strengths = [g, x], [goal, vehicle]
-        if cfg.ground:
-            sources.append(ground_images(x))
-            strengths.append(vehicle)
-        if images:
-            sources.append(ground_images(g))
-            strengths.append(goal)
-        return np.concatenate(sources), np.concatenate(strengths, axis=1)
+    def _threads(self):
+        """A context capping the BLAS threads at guidance.blas_threads for one step (a no-op for null)."""
+        if self.config.blas_threads is None:
+            return contextlib.nullcontext()
+        if self._blas is None:
+            from threadpoolctl import ThreadpoolController
 
-    def _building_sigma(self, sources: np.ndarray, strengths: np.ndarray) -> np.ndarray:
-        """(N, n) panel densities for every vehicle's onset, in one multi-right-hand-side solve.
-
-        sigma_k = A^-1 RHS_k, RHS_k = -(v_inf + sum_s strengths[k, s] v_s) . n: solved per
-        vehicle (N right-hand sides), or per source when there are fewer sources
-        than vehicles (a field of lone vehicles sharing a goal).
-        """
-        influence = point_source_normal_influence(self.solver.centroids, self.solver.normals, sources)
-        dtype = self._inverse_t.dtype
-        if len(sources) < len(strengths):
-            unit = influence.T.astype(dtype, copy=False) @ self._inverse_t                  # (s, n)
-            return self._freestream_sigma - strengths @ unit.astype(float, copy=False)
-        rhs = self._freestream_rhs - strengths @ influence.T                            # (N, n)
-        return (rhs.astype(dtype, copy=False) @ self._inverse_t).astype(float, copy=False)
+            self._blas = ThreadpoolController()
+        return self._blas.limit(limits=self.config.blas_threads, user_api="blas")
 
     def flow(self, positions: np.ndarray, goals: np.ndarray, *, interact: bool = True) -> np.ndarray:
         """Total flow velocity at each vehicle.
@@ -211,19 +607,28 @@ class Guidance:
         Units: m/s for unit strength scales.
         """
         x, g = self._check(positions, goals, interact)
-        sources, strengths = _merge_duplicates(*self._elements(x, g, interact))
-        v = self._freestream + point_source_velocity(x, sources, strengths)
-        if self.solver is not None:
-            v = v + self.solver.velocity(x, self._building_sigma(sources, strengths))
+        with self._threads():
+            return self._flow(x, g, interact)
+
+    def _flow(self, x: np.ndarray, g: np.ndarray, interact: bool) -> np.ndarray:
+        onsets = self._onsets(x, g, interact)
+        cfg = self.config
+        # the goal sink -t d^3 at distance d pulls at t d / (4 pi), straight at the goal
+        v = self._freestream + cfg.target_strength * (g - x) / _FOUR_PI
+        if cfg.ground and cfg.mirror_goals:
+            v = v + _point_flow_each(x, ground_images(g), onsets.q)
+        v = v + onsets.vehicle_flow
+        if self._response is not None:
+            v = v + self._response.flow(onsets)
         return v
 
     # -------------------------------------------------------------- commands
 
     def _lateral_flow(self, x: np.ndarray, lateral: np.ndarray) -> np.ndarray:
         """(m, 3) flow at x of unit uniform onsets along the horizontal directions lateral (m, 3)."""
-        if self.solver is None:
+        if self._response is None:
             return lateral
-        return lateral + self.solver.velocity(x, lateral[:, :2] @ self._lateral_sigma)
+        return lateral + self._response.lateral(x, lateral)
 
     def commands(self, positions: np.ndarray, goals: np.ndarray, *, interact: bool = True) -> np.ndarray:
         """Velocity commands, ENU m/s, one per vehicle: (N, 3) from positions and goals (N, 3) m.
@@ -234,9 +639,20 @@ class Guidance:
         the tie; below guidance.ground_clearance the descent rate is limited
         so that z = 0 is never crossed. ``interact`` as in :meth:`flow`.
         """
-        cfg = self.config
         x, g = self._check(positions, goals, interact)
-        flow = self.flow(x, g, interact=interact)
+        with self._threads():
+            return self.commands_from_flow(x, g, self._flow(x, g, interact))
+
+    def commands_from_flow(self, positions: np.ndarray, goals: np.ndarray, flow: np.ndarray) -> np.ndarray:
+        """The command law of :meth:`commands` applied to given flows (N, 3) at positions, goals (N, 3).
+
+        Each row is independent of the others, so any subset of the vehicles
+        can be passed (e.g. a reference method's flows for a few of them).
+        """
+        cfg = self.config
+        x = np.asarray(positions, dtype=float)
+        g = np.asarray(goals, dtype=float)
+        flow = np.asarray(flow, dtype=float)
         to_goal = g - x
         distance = np.linalg.norm(to_goal, axis=1)
         en_route = distance > 0.0
@@ -273,14 +689,19 @@ class Guidance:
 
         x, command (N, 3); speed (N,) m/s, the cap.  Within guard_distance of a
         body the inward normal component is removed; inside a body the push out
-        grows linearly to the full speed at guard_distance deep.
+        grows linearly to the full speed at guard_distance deep.  Only vehicles
+        within guard_distance of a body's bounding box are looked at closely.
         """
         guard = self.config.guard_distance
-        distance, outward = self._guard.nearest(x)
-        near = np.nonzero(distance < guard)[0]
-        if not len(near):
+        candidates = np.nonzero((_box_distance(x, self._guard_boxes) < guard).any(axis=1))[0]
+        if not len(candidates):
             return command
-        c, n, d = command[near], outward[near], distance[near]
+        distance, outward = self._guard.nearest(x[candidates])
+        inner = np.nonzero(distance < guard)[0]
+        if not len(inner):
+            return command
+        near = candidates[inner]
+        c, n, d = command[near], outward[inner], distance[inner]
         c = c - np.minimum(np.einsum("nd,nd->n", c, n), 0.0)[:, None] * n
         c = c + (speed[near] * np.clip(-d / guard, 0.0, 1.0))[:, None] * n
         norm = np.linalg.norm(c, axis=1)

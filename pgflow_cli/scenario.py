@@ -139,7 +139,12 @@ class GuidanceConfig(_Model):
     exact_panels: int = Field(500, ge=0, description="solver auto: the exact path up to this many panels")
     scale_panels: int = Field(6000, ge=1, description="solver auto: the scale mode above this many panels")
     cluster_gap: PositiveFloat = Field(1.0, description="scale mode: buildings whose bounding boxes are closer than this are solved together, m")
-    scale_radius: PositiveFloat = Field(4.0, description="scale mode: a drone is coupled to the clusters whose bounding spheres are within this distance, m")
+    scale_radius: PositiveFloat = Field(3.0, description="scale mode: a drone is coupled to the clusters whose bounding boxes are within this distance "
+                                                         "of it (farther ones answer its goal as dipoles), m")
+    goal_radius: PositiveFloat = Field(4.5, description="scale mode: a drone is also coupled to the clusters within this distance of its goal "
+                                                        "(they answer the goal's strong sink), m")
+    blas_threads: int | None = Field(1, ge=1, description="BLAS threads during a guidance step (its matrix products are small: more threads "
+                                                          "synchronise more than they gain); null leaves BLAS as configured")
 
 
 # ----------------------------------------------------------------------- buildings

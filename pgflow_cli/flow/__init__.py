@@ -7,7 +7,7 @@ pushes flow away from itself.
 from .elements import ground_images, point_source_normal_influence, point_source_velocity
 from .kernel import (FAR_FIELD_FACTOR, QUADRATURE_FACTOR, Panels, induced_velocity, panel_velocity,
                      panel_velocity_exact, source_triangle_velocity)
-from .solver import GROUND_TOLERANCE, PanelSolver
+from .solver import GROUND_TOLERANCE, PanelSolver, ground_faces
 
 __all__ = [
     "FAR_FIELD_FACTOR",
@@ -15,6 +15,7 @@ __all__ = [
     "QUADRATURE_FACTOR",
     "PanelSolver",
     "Panels",
+    "ground_faces",
     "ground_images",
     "induced_velocity",
     "panel_velocity",

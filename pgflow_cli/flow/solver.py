@@ -38,6 +38,18 @@ _FOUR_PI = 4.0 * np.pi
 GROUND_TOLERANCE = 1e-9
 
 
+def ground_faces(triangles: np.ndarray) -> np.ndarray:
+    """(n,) bool: the triangles (n, 3, 3) lying on z = 0, which the ground as a wall replaces.
+
+    Raises ValueError for geometry below z = 0 (it would overlap its image).
+    """
+    tol = GROUND_TOLERANCE * max(1.0, float(np.abs(triangles).max(initial=0.0)))
+    if len(triangles) and triangles[..., 2].min() < -tol:
+        raise ValueError(f"geometry reaches z = {triangles[..., 2].min():.6g} m below the ground "
+                         "(z = 0), which is a wall when the ground is on")
+    return np.all(np.abs(triangles[..., 2]) <= tol, axis=1)
+
+
 def _normal_influence(panels: Panels, sources: Panels, far_factor: float | None) -> np.ndarray:
     """(n, s) normal velocity at panels' centroids due to unit density on each source panel."""
     x, nrm = panels.centroids, panels.normals
@@ -87,11 +99,7 @@ class PanelSolver:
         self.far_factor = far_factor
         self.dropped = 0
         if self.ground:
-            tol = GROUND_TOLERANCE * max(1.0, float(np.abs(tri).max()))
-            if tri[..., 2].min() < -tol:
-                raise ValueError(f"geometry reaches z = {tri[..., 2].min():.6g} m below the ground "
-                                 "(z = 0), which is a wall when the ground is on")
-            on_ground = np.all(np.abs(tri[..., 2]) <= tol, axis=1)
+            on_ground = ground_faces(tri)
             self.dropped = int(on_ground.sum())
             tri = tri[~on_ground]
             if len(tri) == 0:

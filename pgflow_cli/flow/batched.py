@@ -1,0 +1,363 @@
+"""The per-step fast path: many vehicles' onsets, densities and flows as float32 matrix products.
+
+Three pieces, each exact to float32 round-off or to a stated bound:
+
+* :class:`PointInfluence` -- the normal velocity at panel centroids of
+  unit point sources (one per row), the right-hand sides' building block;
+* :class:`CompressedInverse` -- A^-T (sigma = rhs @ A^-T) in blocks of
+  nearby panels: the diagonal blocks dense, the off-diagonal ones (panels of
+  different bodies or far parts of one) by their truncated SVD, whose ranks
+  are a few percent of the block sizes (measured: 3 to 7 at 1e-5 between
+  buildings 3 m apart; 16 % of A^-T kept for ten buildings), so one step's
+  solve costs a fraction of the dense product;
+* :class:`PanelField` -- the velocity of every panel (and its ground image)
+  at many points, each point with its own densities: every panel as three
+  point sources at its degree-2 Gauss points, a matrix product over all
+  pairs (0.21 % per panel at 3 panel radii, falling as (radius / distance)^4),
+  the exact kernel for the pairs closer than that (:class:`NearPairs`); or,
+  far from every panel, each panel as one point source at its centroid.
+
+Coordinates are shifted to an origin inside the scene before rounding to
+float32, so that distances keep their relative precision. All loops are over
+fixed-size chunks of points or over blocks of panels, never over single
+panels or points.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
+
+from .kernel import FAR_FIELD_FACTOR, QUADRATURE_FACTOR, Panels, _inverse_cube, _kernel
+
+SINGLE = np.float32
+_FOUR_PI = 4.0 * np.pi
+
+#: Float32 (point, source) elements per chunk: 128 kB per temporary, so a
+#: chunk's half-dozen temporaries stay in a core's L2 cache.
+_CHUNK_ELEMENTS = 1 << 15
+
+#: Squared distances are floored at this (m^2): a point on a point source
+#: (never a vehicle, which is never on a panel) gets a finite, zero-offset term.
+_MIN_DISTANCE_SQ = 1e-12
+
+#: Off-diagonal blocks are truncated where their singular values fall below
+#: this fraction of the largest singular value of A^-1 (cond(A) is of order
+#: 2 to 10, so the densities keep about this relative accuracy).
+COMPRESSION_TOLERANCE = 1e-6
+
+#: Most panels per block of the compressed inverse: bodies larger than this
+#: are bisected (their halves' coupling is of higher rank, but still low).
+BLOCK_PANELS = 384
+
+#: Bodies smaller than BLOCK_PANELS / this are pooled into shared blocks.
+_SMALL_BODY_FRACTION = 8
+
+#: Randomized range finder for an off-diagonal block: a first guess of its
+#: rank plus oversampling; blocks whose rank reaches it get a full SVD.
+_RANK_GUESS = 24
+_OVERSAMPLING = 8
+
+
+def body_labels(triangles: np.ndarray) -> np.ndarray:
+    """(n,) int: the connected component (body) of each triangle (n, 3, 3), by shared vertices."""
+    n = len(triangles)
+    _, vertex = np.unique(triangles.reshape(-1, 3), axis=0, return_inverse=True)
+    vertex = vertex.reshape(-1)
+    faces = np.repeat(np.arange(n), 3)
+    incidence = scipy.sparse.coo_matrix((np.ones(3 * n), (faces, n + vertex)), shape=(n + vertex.max() + 1,) * 2)
+    _, labels = scipy.sparse.csgraph.connected_components(incidence, directed=False)
+    return labels[:n]
+
+
+def bisect(points: np.ndarray, index: np.ndarray, leaf: int) -> list[np.ndarray]:
+    """Recursive coordinate bisection of points[index] (along the longest extent) into parts of <= leaf."""
+    parts, pending = [], [index]
+    while pending:
+        part = pending.pop()
+        if len(part) <= leaf:
+            parts.append(part)
+            continue
+        p = points[part]
+        axis = int(np.argmax(p.max(axis=0) - p.min(axis=0)))
+        ordered = part[np.argsort(p[:, axis], kind="stable")]
+        half = len(ordered) // 2
+        pending += [ordered[half:], ordered[:half]]
+    return parts
+
+
+def panel_blocks(triangles: np.ndarray, leaf: int = BLOCK_PANELS) -> list[np.ndarray]:
+    """Index arrays of the panels (n, 3, 3) by body, bodies larger than ``leaf`` bisected.
+
+    Bodies of fewer than leaf / 8 panels (or a triangle soup without shared
+    vertices) are pooled and bisected together, so no block is tiny.
+    """
+    labels = body_labels(triangles)
+    centroids = triangles.mean(axis=1)
+    sizes = np.bincount(labels)
+    small = np.isin(labels, np.nonzero(sizes < leaf // _SMALL_BODY_FRACTION)[0])
+    blocks = bisect(centroids, np.nonzero(small)[0], leaf) if small.any() else []
+    for body in np.nonzero(sizes >= leaf // _SMALL_BODY_FRACTION)[0]:
+        blocks += bisect(centroids, np.nonzero(labels == body)[0], leaf)
+    return blocks
+
+
+#: Power iterations for the 2-norm of A^-1 (a few suffice: only its order of magnitude sets the truncation).
+_POWER_ITERATIONS = 10
+
+
+def _norm_estimate(m: np.ndarray) -> float:
+    """The 2-norm of a square matrix by power iteration on m^T m from a fixed start."""
+    v = np.ones(len(m)) / np.sqrt(len(m))
+    norm = 0.0
+    for _ in range(_POWER_ITERATIONS):
+        w = m.T @ (m @ v)
+        norm = float(np.sqrt(np.linalg.norm(w)))
+        v = w / np.linalg.norm(w)
+    return norm
+
+
+def _low_rank(block: np.ndarray, threshold: float, rng: np.random.Generator):
+    """(left (p, r), right (r, q)) with left @ right within ``threshold`` (2-norm) of block, or None if dense is cheaper."""
+    p, q = block.shape
+    guess = min(_RANK_GUESS + _OVERSAMPLING, p, q)
+    basis, _ = np.linalg.qr(block @ rng.standard_normal((q, guess)))
+    u, s, vt = np.linalg.svd(basis.T @ block, full_matrices=False)
+    if guess < min(p, q) and s[-1] > threshold:          # the guess was too small: do it fully
+        u, s, vt = np.linalg.svd(block, full_matrices=False)
+        basis = np.eye(p)
+    rank = int(np.count_nonzero(s > threshold))
+    if rank * (p + q) >= p * q:
+        return None
+    return basis @ (u[:, :rank] * s[:rank]), vt[:rank]
+
+
+class CompressedInverse:
+    """sigma = rhs @ A^-T for many right-hand sides, from A^-T in compressed blocks (float32).
+
+    inverse_t : (n, n) float, A^-T
+    blocks : index arrays partitioning range(n) (e.g. :func:`panel_blocks`)
+    tolerance : relative truncation of the off-diagonal blocks
+
+    Works in block order: ``order`` (n,) lists the panels block by block,
+    :meth:`apply` takes and returns arrays whose columns follow it.
+    Attributes: order, bounds (blocks + 1,) column offsets, stored (float32
+    numbers kept; n^2 for the dense inverse).
+    """
+
+    def __init__(self, inverse_t: np.ndarray, blocks: list[np.ndarray], tolerance: float = COMPRESSION_TOLERANCE):
+        self.order = np.concatenate(blocks)
+        self.bounds = np.concatenate([[0], np.cumsum([len(b) for b in blocks])])
+        self.size = len(self.order)
+        m = np.asarray(inverse_t)[np.ix_(self.order, self.order)]
+        threshold = tolerance * _norm_estimate(m)
+        rng = np.random.default_rng(0)                # the randomized range finder, deterministic
+        count = len(blocks)
+        dense: dict[int, list[tuple[int, np.ndarray]]] = {i: [] for i in range(count)}
+        left: list[list[np.ndarray]] = [[] for _ in range(count)]
+        right: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(count)]
+        self.stored = 0
+        for j in range(count):
+            rows = slice(self.bounds[j], self.bounds[j + 1])
+            for i in range(count):
+                block = m[rows, self.bounds[i]:self.bounds[i + 1]]
+                factors = None if i == j else _low_rank(block, threshold, rng)
+                if factors is None:
+                    dense[i].append((j, np.ascontiguousarray(block, dtype=SINGLE)))
+                    self.stored += block.size
+                else:
+                    left[j].append(factors[0])
+                    right[i].append((j, len(left[j]) - 1, factors[1]))
+                    self.stored += factors[0].size + factors[1].size
+        # per source block j one product rhs_j @ [L_j1 L_j2 ...] into the columns of one array T
+        self._left, offsets, column = [], {}, 0
+        for j in range(count):
+            if left[j]:
+                stacked = np.ascontiguousarray(np.concatenate(left[j], axis=1), dtype=SINGLE)
+                self._left.append((j, column, stacked))
+                for slot, factor in enumerate(left[j]):
+                    offsets[j, slot] = column
+                    column += factor.shape[1]
+        self.rank = column
+        # per target block i: its dense blocks, and the T columns and stacked R factors of its low-rank ones
+        self._targets = []
+        for i in range(count):
+            columns = [np.arange(offsets[j, slot], offsets[j, slot] + r.shape[0]) for j, slot, r in right[i]]
+            stacked = (np.ascontiguousarray(np.concatenate([r for _, _, r in right[i]]), dtype=SINGLE)
+                       if right[i] else None)
+            self._targets.append((dense[i], np.concatenate(columns) if columns else None, stacked))
+
+    def apply(self, rhs: np.ndarray) -> np.ndarray:
+        """rhs (k, n) float32 in block order -> sigma (k, n) float32 in block order."""
+        b = self.bounds
+        low = np.empty((len(rhs), self.rank), dtype=SINGLE)
+        for j, column, stacked in self._left:
+            np.matmul(rhs[:, b[j]:b[j + 1]], stacked, out=low[:, column:column + stacked.shape[1]])
+        out = np.empty((len(rhs), self.size), dtype=SINGLE)
+        for i, (dense, columns, stacked) in enumerate(self._targets):
+            target = out[:, b[i]:b[i + 1]]
+            if stacked is not None:
+                np.matmul(low[:, columns], stacked, out=target)
+            else:
+                target[...] = 0.0
+            for j, block in dense:
+                target += rhs[:, b[j]:b[j + 1]] @ block
+        return out
+
+
+def _chunks(count: int, width: int):
+    rows = max(1, _CHUNK_ELEMENTS // max(width, 1))
+    for start in range(0, count, rows):
+        yield slice(start, min(start + rows, count))
+
+
+def _lifted(points: np.ndarray) -> np.ndarray:
+    """(m, 5) float32 rows (x, y, z, |x|^2, 1): with :func:`_distance_columns`, squared distances in one product."""
+    return np.column_stack([points, np.einsum("md,md->m", points, points), np.ones(len(points))]).astype(SINGLE)
+
+
+def _distance_columns(points: np.ndarray) -> np.ndarray:
+    """(5, p) float32 columns (-2 y, 1, |y|^2): _lifted(x) @ this = |x - y|^2 for every pair."""
+    return np.ascontiguousarray(np.column_stack([-2.0 * points, np.ones(len(points)),
+                                                 np.einsum("pd,pd->p", points, points)]).T, dtype=SINGLE)
+
+
+class PointInfluence:
+    """Normal velocity at panel centroids of unit point sources: the right-hand sides' building block.
+
+    centroids, normals : (n, 3) float (m; unit), origin : (3,) the float32 shift.
+    Calling with sources (m, 3) m returns (m, n) float32: entry (k, i) is
+    n_i . (c_i - s_k) / (4 pi |c_i - s_k|^3).
+    """
+
+    def __init__(self, centroids: np.ndarray, normals: np.ndarray, origin: np.ndarray):
+        c = centroids - origin
+        self.origin = origin
+        self._distance = _distance_columns(c)                                        # (5, n)
+        # (s, |s|^2, 1) @ this = (c - s) . n / (4 pi)
+        self._offset = np.ascontiguousarray(np.column_stack([-normals, np.zeros(len(c)),
+                                                             np.einsum("nd,nd->n", c, normals)]).T / _FOUR_PI,
+                                            dtype=SINGLE)
+        self.count = len(c)
+
+    def __call__(self, sources: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        s = _lifted(np.asarray(sources, dtype=float) - self.origin)
+        out = np.empty((len(s), self.count), dtype=SINGLE) if out is None else out
+        for rows in _chunks(len(s), self.count):
+            dist_sq = s[rows] @ self._distance
+            np.maximum(dist_sq, SINGLE(_MIN_DISTANCE_SQ), out=dist_sq)
+            cube = np.sqrt(dist_sq)
+            cube *= dist_sq
+            np.divide(s[rows] @ self._offset, cube, out=out[rows])
+        return out
+
+
+class _PointSet:
+    """Point sources standing in for panels: positions (p, 3) shifted, float32; each panel's weight per point."""
+
+    def __init__(self, points: np.ndarray, per_panel: int, weight: np.ndarray):
+        self.points = np.ascontiguousarray(points, dtype=SINGLE)
+        self.distance = _distance_columns(points)
+        self.per_panel = per_panel
+        self.weight = weight.astype(SINGLE)
+
+
+class PanelField:
+    """Velocity of unit-density panels (and their ground images) at many points, each with its own densities.
+
+    panels : the panels solved for (n); ground : add each panel's mirror
+    image about z = 0 carrying the same density; origin : (3,) float32 shift.
+    Every panel acts as three point sources of a third of its area at its
+    degree-2 Gauss points, in one matrix product over all pairs; pairs closer
+    than QUADRATURE_FACTOR radii (measured from its first Gauss point) get
+    the exact kernel instead. With ``far=True`` each panel is one point
+    source at its centroid: for points beyond ``far_distance`` of every
+    panel's centroid (``far_factor`` panel radii; at FAR_FIELD_FACTOR
+    <= 0.5 % per panel, growing as (radius / distance)^2 closer).
+    """
+
+    def __init__(self, panels: Panels, ground: bool, origin: np.ndarray, far_factor: float = FAR_FIELD_FACTOR):
+        sources = panels.concatenate(panels.mirrored()) if ground else panels
+        self.count = len(panels)
+        self.sources = sources
+        self.origin = origin
+        copies = 2 if ground else 1
+        # columns ordered Gauss point q, then source (panels, then images)
+        gauss = (sources.gauss_points - origin).transpose(1, 0, 2).reshape(-1, 3)
+        self._gauss = _PointSet(gauss, 3 * copies, panels.areas / (3.0 * _FOUR_PI))
+        self._centroids = _PointSet(sources.centroids - origin, copies, panels.areas / _FOUR_PI)
+        self._near_sq = ((QUADRATURE_FACTOR * sources.radii) ** 2).astype(SINGLE)
+        self.far_distance = far_factor * float(sources.radii.max())
+
+    def velocity(self, points: np.ndarray, sigma: np.ndarray, *, far: bool = False) -> np.ndarray:
+        """points (m, 3) m, sigma (m, n) densities (float32, one row per point) -> (m, 3) float, m/s."""
+        out, near = self.velocity_apart(points, sigma, far=far)
+        if len(near.rows):
+            out += near.correction(len(out))
+        return out
+
+    def velocity_apart(self, points: np.ndarray, sigma: np.ndarray, *, far: bool = False) -> tuple[np.ndarray, "NearPairs"]:
+        """:meth:`velocity` without the near pairs' exact correction, and those pairs (to correct in bulk)."""
+        x = np.asarray(points, dtype=float)
+        shifted = x - self.origin
+        lifted = _lifted(shifted)
+        sigma = np.asarray(sigma, dtype=SINGLE)
+        out = np.empty((len(x), 3))
+        near_rows, near_sources = [], []
+        s = len(self.sources)
+        sources = self._centroids if far else self._gauss
+        for rows in _chunks(len(x), len(sources.points)):
+            dist_sq = lifted[rows] @ sources.distance
+            if not far:
+                i, j = np.nonzero(dist_sq[:, :s] < self._near_sq)
+                near_rows.append(i + rows.start)
+                near_sources.append(j)
+            np.maximum(dist_sq, SINGLE(_MIN_DISTANCE_SQ), out=dist_sq)
+            weight = np.sqrt(dist_sq)
+            weight *= dist_sq
+            per_panel = weight.reshape(len(dist_sq), sources.per_panel, self.count)
+            np.divide((sigma[rows] * sources.weight)[:, None, :], per_panel, out=per_panel)   # sigma a / r^3
+            out[rows] = shifted[rows] * weight.sum(axis=1, dtype=float)[:, None] - weight @ sources.points
+        if near_rows:
+            i, j = np.concatenate(near_rows), np.concatenate(near_sources)
+        else:
+            i = j = np.zeros(0, dtype=np.intp)
+        return out, NearPairs(self.sources, x[i], i, j, sigma[i, j % self.count].astype(float))
+
+
+class NearPairs:
+    """(point, source panel) pairs closer than QUADRATURE_FACTOR radii, with their densities.
+
+    sources : the Panels indexed by ``panel``; points (p, 3) m; rows (p,)
+    the output row of each pair; sigma (p,) its density. :meth:`join` pools
+    pairs of several fields (each with its own sources) for one bulk correction.
+    """
+
+    def __init__(self, sources: Panels, points: np.ndarray, rows: np.ndarray, panel: np.ndarray, sigma: np.ndarray):
+        self.sources, self.points, self.rows, self.panel, self.sigma = sources, points, rows, panel, sigma
+
+    @staticmethod
+    def join(parts: list[tuple["NearPairs", np.ndarray, int]], sources: Panels) -> "NearPairs":
+        """Pairs of several fields as one: parts of (pairs, output rows of its points, offset of its
+        sources within ``sources``)."""
+        parts = [(p, rows, offset) for p, rows, offset in parts if len(p.rows)]
+        if not parts:
+            empty = np.zeros(0, dtype=np.intp)
+            return NearPairs(sources, np.zeros((0, 3)), empty, empty, np.zeros(0))
+        return NearPairs(sources, np.concatenate([p.points for p, _, _ in parts]),
+                         np.concatenate([rows[p.rows] for p, rows, _ in parts]),
+                         np.concatenate([p.panel + offset for p, _, offset in parts]),
+                         np.concatenate([p.sigma for p, _, _ in parts]))
+
+    def correction(self, count: int) -> np.ndarray:
+        """(count, 3): exact minus Gauss-point velocity of every pair times its density, summed per row."""
+        src, x, j = self.sources, self.points, self.panel
+        exact = _kernel(x.T, *src._pairs(j)).T                         # (p, 3)
+        delta = x[:, None, :] - src.gauss_points[j]                    # (p, 3, 3)
+        scale = (src.areas[j] / (3.0 * _FOUR_PI))[:, None] * _inverse_cube(np.einsum("pqd,pqd->pq", delta, delta))
+        change = (exact - np.einsum("pq,pqd->pd", scale, delta)) * self.sigma[:, None]
+        out = np.zeros((count, 3))
+        for d in range(3):
+            out[:, d] = np.bincount(self.rows, weights=change[:, d], minlength=count)
+        return out
