@@ -9,10 +9,8 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
 import struct
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +18,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from natnet_fixtures import fixtures_dir
 from pgflow_cli.natnet import (
     AnalogData, Asset, AssetDescription, CameraDescription, ConnectRequest, DeviceDescription, EchoRequest,
     EchoResponse, ForcePlateDescription, FrameOfData, LabeledMarker, MarkerDescription, MarkerSet,
@@ -31,15 +30,7 @@ from pgflow_cli.natnet import (
 )
 
 
-def _fixtures_dir() -> Path:
-    override = os.environ.get("PGFLOW_FIXTURES")
-    if override:
-        root = Path(override)
-        return root / "natnet" if (root / "natnet").is_dir() else root
-    return Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "natnet"
-
-
-FIXTURES = _fixtures_dir()
+FIXTURES = fixtures_dir()
 SINGLE = FIXTURES / "v3-motive-2.1"
 STREAM = FIXTURES / "v3-motive-2.1-stream"
 needs_fixtures = pytest.mark.skipif(

@@ -7,7 +7,6 @@ ephemeral ports, multicast uses a fresh port and a group per test.
 from __future__ import annotations
 
 import math
-import os
 import socket
 import threading
 import time
@@ -16,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from natnet_fixtures import fixtures_dir
 from pgflow_cli.natnet import (
     ConnectRequest, MessageId, MotiveServer, NatNetClient, decode_message, encode_request, motive_to_enu,
     yaw_from_quaternion,
@@ -197,16 +197,8 @@ def test_bad_packets_are_counted_and_the_receiver_survives():
         assert server.clients == (client.local_address,)
 
 
-def _fixtures_dir() -> Path:
-    override = os.environ.get("PGFLOW_FIXTURES")
-    if override:
-        root = Path(override)
-        return root / "natnet" if (root / "natnet").is_dir() else root
-    return Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "natnet"
-
-
 def test_client_decodes_captured_motive_packets_over_udp():
-    fixtures = _fixtures_dir()
+    fixtures = fixtures_dir()
     single, stream = fixtures / "v3-motive-2.1", fixtures / "v3-motive-2.1-stream"
     if not single.is_dir() or not stream.is_dir():
         pytest.skip(f"NatNet capture fixtures not found at {fixtures}")
