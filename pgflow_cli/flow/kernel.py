@@ -180,43 +180,37 @@ def _kernel(x, centroids, normals, areas, radii_sq, edge_normals, edge_lengths, 
     (centroids (3, ...), normals (3, ...), edge_normals (3 edges, 3, ...),
     offsets (3 vertices, 3, ...), edge_lengths and slack (3, ...), areas and
     radii_sq (...)), all broadcasting to one shape (...) of (point, panel)
-    pairs. Returns (3, ...) velocity per unit density.
+    pairs. Returns (3, ...) velocity per unit density. Each line works on all
+    three vertices (or edges) at once, so a few pairs cost few numpy calls.
     """
     b_c = [x[d] - centroids[d] for d in range(3)]
-    b = [[b_c[d] - offsets[k][d] for d in range(3)] for k in range(3)]   # x - p_k
-    r = [np.sqrt(bk[0] * bk[0] + bk[1] * bk[1] + bk[2] * bk[2]) for bk in b]
+    b = [b_c[d] - offsets[:, d] for d in range(3)]                   # component d of x - p_k, (3 vertices, ...)
+    r = np.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
     ref = np.sqrt(b_c[0] * b_c[0] + b_c[1] * b_c[1] + b_c[2] * b_c[2] + radii_sq)
     # ref - r_k = (ref^2 - r_k^2) / (ref + r_k), a numerator free of cancellation
-    gap = [(2.0 * (b_c[0] * offsets[k][0] + b_c[1] * offsets[k][1] + b_c[2] * offsets[k][2])
-            + slack[k]) / (ref + r[k]) for k in range(3)]
-    in_plane = [0.0, 0.0, 0.0]
-    dots = []
+    gap = (2.0 * (b_c[0] * offsets[:, 0] + b_c[1] * offsets[:, 1] + b_c[2] * offsets[:, 2]) + slack) / (ref + r)
+    bn = [component[_NEXT] for component in b]                       # x - p_k+1: edge k runs from p_k to p_k+1
+    r_next = r[_NEXT]
+    s = r + r_next
+    dot = b[0] * bn[0] + b[1] * bn[1] + b[2] * bn[2]
+    rr = r * r_next
     with np.errstate(divide="ignore", invalid="ignore"):
-        for k in range(3):
-            k1 = _NEXT[k]
-            bk, bn = b[k], b[k1]
-            d_k = edge_lengths[k]
-            s = r[k] + r[k1]
-            dot = bk[0] * bn[0] + bk[1] * bn[1] + bk[2] * bn[2]
-            dots.append(dot)
-            rr = r[k] * r[k1]
-            # t = r r' + b.b' = (s - d)(s + d) / 2, by whichever form has no cancellation
-            c0 = bk[1] * bn[2] - bk[2] * bn[1]
-            c1 = bk[2] * bn[0] - bk[0] * bn[2]
-            c2 = bk[0] * bn[1] - bk[1] * bn[0]
-            t = np.where(dot >= 0.0, rr + dot, (c0 * c0 + c1 * c1 + c2 * c2) / (rr - dot))
-            u = d_k / s
-            excess = np.where(u <= _SERIES_U_MAX, _atanh_minus_identity(np.minimum(u, _SERIES_U_MAX)),
-                              0.5 * np.log1p(d_k * (s + d_k) / t) - u)
-            weight = (gap[k] + gap[k1]) / (s * ref) + 2.0 * excess / d_k
-            for d in range(3):
-                in_plane[d] = in_plane[d] + weight * edge_normals[k][d]
+        # t = r r' + b.b' = (s - d)(s + d) / 2, by whichever form has no cancellation
+        c0 = b[1] * bn[2] - b[2] * bn[1]
+        c1 = b[2] * bn[0] - b[0] * bn[2]
+        c2 = b[0] * bn[1] - b[1] * bn[0]
+        t = np.where(dot >= 0.0, rr + dot, (c0 * c0 + c1 * c1 + c2 * c2) / (rr - dot))
+        u = edge_lengths / s
+        excess = 0.5 * np.log1p(edge_lengths * (s + edge_lengths) / t) - u
+        if u.size and u.min() <= _SERIES_U_MAX:   # far from the edge (never for near pairs): the series
+            excess = np.where(u <= _SERIES_U_MAX, _atanh_minus_identity(np.minimum(u, _SERIES_U_MAX)), excess)
+        weight = (gap + gap[_NEXT]) / (s * ref) + 2.0 * excess / edge_lengths
     # Van Oosterom & Strackee: tan(Omega / 2) = b1.(b2 x b3) / denominator, b1.(b2 x b3) = 2 A h
     triple = 2.0 * areas * (b_c[0] * normals[0] + b_c[1] * normals[1] + b_c[2] * normals[2])
     triple += 0.0  # turns -0.0 into +0.0: a point on the panel gets the n-side limit
-    denom = r[0] * r[1] * r[2] + dots[0] * r[2] + dots[1] * r[0] + dots[2] * r[1]
+    denom = r[0] * r[1] * r[2] + dot[0] * r[2] + dot[1] * r[0] + dot[2] * r[1]
     omega = 2.0 * np.arctan2(triple, denom)
-    return np.stack([(in_plane[d] + omega * normals[d]) / _FOUR_PI for d in range(3)])
+    return np.stack([((weight * edge_normals[:, d]).sum(axis=0) + omega * normals[d]) / _FOUR_PI for d in range(3)])
 
 
 def _row_chunks(m: int, n: int, pairs: int = _CHUNK_PAIRS):
