@@ -6,13 +6,14 @@ Files in a log folder:
     One row per drone per tick, columns :data:`LOG_COLUMNS`.  Floats are
     written as Python's shortest round-trip repr, so reading a log gives back
     exactly the float64 values the loop used (``replay --resimulate`` relies
-    on it) and the same run always gives the same bytes.  Flushed every tick.
+    on it) and the same run always gives the same bytes.  Written through to
+    the operating system at every tick (:class:`LogWriter` has the policy).
 ``events.csv``
     :data:`EVENT_COLUMNS`: goals reached, landings, collisions, geofence
     breaches, overruns, safety responses.  Flushed as written.
 ``ticks.csv``
     :data:`TICK_COLUMNS`: wall-clock timing of each tick (not deterministic,
-    which is why it is not in ``log.csv``).
+    which is why it is not in ``log.csv``).  Written through every tick.
 ``scenario.yaml``
     The resolved scenario, every default written out; mesh files are copied
     to ``meshes/`` and the scenario points at the copies.
@@ -174,51 +175,83 @@ def _setup_json(scenario: "Scenario", mission: MissionConfig) -> dict:
     }
 
 
+def _csv_field(value: str) -> str:
+    """``value`` as :mod:`csv` writes it inside a row (quoted where it must be)."""
+    out = io.StringIO()
+    csv.writer(out, lineterminator="\n").writerow([value, ""])
+    return out.getvalue()[:-2]   # less the "," of the empty last field and the line end
+
+
 class LogWriter:
     """The flight recorder of :mod:`pgflow_cli.loop`: writes ``log.csv``, ``events.csv``, ``ticks.csv``.
 
     Use :func:`start_log` to create the folder with its sidecar files.
+
+    Flush policy (the design wants a crash to lose at most a second of log):
+    every :meth:`write_tick` ends with ``log.csv`` and ``ticks.csv`` handed to
+    the operating system (one write each, the tick's rows whole), and every
+    :meth:`write_events` with ``events.csv``; so a crash, a kill or Ctrl-C
+    loses nothing already written, and a cut can only fall in the last tick's rows.
+
+    The tick rows are formatted here rather than by :mod:`csv`, with the
+    same bytes: every number is its ``repr`` (a float's shortest round-trip
+    repr), text fields are quoted as :mod:`csv` quotes them.
     """
 
     def __init__(self, folder: Path, names: Sequence[str]):
         self.folder = Path(folder)
         self.names = tuple(names)
         self.log_path = self.folder / "log.csv"
-        self._files = [open(self.folder / name, "w", newline="", encoding="utf-8")
-                       for name in ("log.csv", "events.csv", "ticks.csv")]
-        self._log, self._events, self._ticks = (csv.writer(f, lineterminator="\n") for f in self._files)
-        self._log.writerow(LOG_COLUMNS)
+        # unbuffered binary files: one write is one system call, so nothing waits in a buffer between ticks
+        self._log_file = open(self.log_path, "wb", buffering=0)
+        self._ticks_file = open(self.folder / "ticks.csv", "wb", buffering=0)
+        self._events_file = open(self.folder / "events.csv", "w", newline="", encoding="utf-8")
+        self._events = csv.writer(self._events_file, lineterminator="\n")
+        self._name_fields = [_csv_field(name) for name in self.names]
+        self._state_fields = [_csv_field(name) for name in STATE_NAMES]
+        self._goal_bytes = b""            # the goal block of the last tick, as raw bytes, and its dtype...
+        self._goal_dtype = None
+        self._goal_fields: list[str] = []  # ...and its text, per drone: goals rarely change
+        self._write(self._log_file, ",".join(LOG_COLUMNS) + "\n")
+        self._write(self._ticks_file, ",".join(TICK_COLUMNS) + "\n")
         self._events.writerow(EVENT_COLUMNS)
-        self._ticks.writerow(TICK_COLUMNS)
-        self._flush()
+        self._events_file.flush()
 
-    def _flush(self) -> None:
-        for f in self._files:
-            f.flush()
+    @staticmethod
+    def _write(file, text: str) -> None:
+        data = memoryview(text.encode("utf-8"))
+        while data:   # a regular file takes it all at once; a short write goes on where it stopped
+            data = data[file.write(data):]
 
     def write_tick(self, record: TickRecord) -> None:
-        """Append N rows (one per drone) and the tick's timing; flush."""
-        # tolist() gives Python floats, which csv writes as their shortest round-trip repr
-        values = np.concatenate([record.positions, record.velocities, record.commands, record.goals],
-                                axis=1).tolist()
+        """Append N rows (one per drone) to ``log.csv`` and the tick's timing to ``ticks.csv``; hand both to the OS."""
+        # one array as before, so every column has the dtype it always had; tolist() gives Python numbers
+        values = np.concatenate([record.positions, record.velocities, record.commands, record.goals], axis=1)
+        rows = values.tolist()
+        key = values[:, 9:].tobytes()   # the goals' bits: equal floats may differ in text (0.0 and -0.0)
+        if key != self._goal_bytes or values.dtype != self._goal_dtype:
+            self._goal_bytes, self._goal_dtype = key, values.dtype
+            self._goal_fields = [",".join(map(repr, row[9:])) for row in rows]
         states = record.states.tolist()
         goal_index = record.goal_index.tolist()
         ages = record.ages.tolist()
         t = float(record.t)
-        self._log.writerows([record.tick, t, name, *values[i], STATE_NAMES[states[i]], goal_index[i], ages[i]]
-                            for i, name in enumerate(self.names))
-        self._ticks.writerow([record.tick, t, f"{record.loop_s * 1e3:.3f}", f"{record.guidance_s * 1e3:.3f}",
-                              f"{record.late_s * 1e3:.3f}"])
-        self._flush()
+        head = f"{record.tick},{t!r},"
+        state_fields, goal_fields = self._state_fields, self._goal_fields
+        self._write(self._log_file, "".join([
+            f"{head}{name},{','.join(map(repr, rows[i][:9]))},{goal_fields[i]},{state_fields[states[i]]},"
+            f"{goal_index[i]!r},{ages[i]!r}\n" for i, name in enumerate(self._name_fields)]))
+        self._write(self._ticks_file, f"{record.tick},{t!r},{record.loop_s * 1e3:.3f},"
+                                      f"{record.guidance_s * 1e3:.3f},{record.late_s * 1e3:.3f}\n")
 
     def write_events(self, events: Sequence[Event]) -> None:
         if not events:
             return
         self._events.writerows([float(e.t), e.tick, e.kind, ";".join(e.drones), e.detail] for e in events)
-        self._files[1].flush()
+        self._events_file.flush()
 
     def close(self) -> None:
-        for f in self._files:
+        for f in (self._log_file, self._events_file, self._ticks_file):
             f.close()
 
     def __enter__(self) -> "LogWriter":

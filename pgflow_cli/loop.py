@@ -22,6 +22,7 @@ All positions are ENU metres, velocities m/s, times s.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import time
@@ -35,6 +36,8 @@ log = logging.getLogger(__name__)
 
 # a duration of exactly k ticks must not lose its last tick to rounding (0.3 * 40 = 11.999...)
 _TICK_SLACK = 1e-9
+# relative widening of a threshold that a quick pre-test compares against, far above float64 rounding
+_ROUNDING = 1e-9
 
 
 class State(IntEnum):
@@ -50,6 +53,10 @@ class State(IntEnum):
 
 STATE_NAMES: tuple[str, ...] = tuple(s.name.lower() for s in State)
 GUIDED_STATES: frozenset[str] = frozenset({"flying", "following"})
+
+# State codes as plain ints for the per-tick array compares (an IntEnum member lookup costs more than they do)
+_FLYING, _FOLLOWING, _HOVERING, _LANDING, _LANDED = (int(s) for s in (State.FLYING, State.FOLLOWING, State.HOVERING,
+                                                                   State.LANDING, State.LANDED))
 
 
 class Action(IntEnum):
@@ -99,7 +106,10 @@ class CommandSink(Protocol):
 
 
 class GuidanceLaw(Protocol):
-    """Velocity commands (N, 3) m/s for drones at ``positions`` (N, 3) going to ``goals`` (N, 3)."""
+    """Velocity commands (N, 3) m/s for drones at ``positions`` (N, 3) going to ``goals`` (N, 3).
+
+    A law may also offer ``threads()``, a context the loop enters once around all its ticks.
+    """
 
     def commands(self, positions: np.ndarray, goals: np.ndarray) -> np.ndarray: ...
 
@@ -238,53 +248,78 @@ class Missions:
         no_goals = ~self.is_follower & (self.n_goals == 0)
         self.states[no_goals] = State.HOVERING
         self._hover_until[no_goals] = config.hover_s
+        self._next_landing_s = float(self._hover_until.min(initial=math.inf))  # no drone lands before this
+        self._goal_rows = table.reshape(-1, 3)                                  # (N G, 3)
+        self._row_start = np.arange(n) * width                                  # (N,) drone i's first row there
+        self._last_slot = width - 1
+        self._current = self._current_goals()                                   # (N, 3) follows goal_index
+        self._arrival_sq = (config.arrival_radius_m * (1.0 + _ROUNDING)) ** 2     # m^2
+        self._not_follower = ~self.is_follower
+        self._followers = np.flatnonzero(self.is_follower)                     # (F,) drone indices
+        self._follower_targets = self._follow_index[self._followers]            # (F,) their target indices
 
     def _event(self, tick: int, t: float, kind: str, i: int, detail: str) -> Event:
         return Event(t, tick, kind, (self.names[i],), detail)
+
+    def _current_goals(self) -> np.ndarray:
+        """(N, 3) each drone's current goal (its last one once all are reached), a new array."""
+        return self._goal_rows[self._row_start + np.minimum(self.goal_index, self._last_slot)]
+
+    def _next_goals(self, tick: int, t: float, reached: np.ndarray, events: list[Event]) -> None:
+        """Drones ``reached`` (N,) bool have reached their current goal: on to the next, or hover after the last."""
+        for i in np.flatnonzero(reached):
+            events.append(self._event(tick, t, "goal_reached", i, f"goal {self.goal_index[i] + 1}/{self.n_goals[i]}"))
+        self.goal_index[reached] += 1
+        finished = reached & (self.goal_index >= self.n_goals)
+        self.states[finished] = State.HOVERING
+        self._hover_until[finished] = t + self.config.hover_s
+        self._next_landing_s = float(self._hover_until.min())
+        self._current = self._current_goals()
 
     def update(self, tick: int, t: float, positions: np.ndarray) -> tuple[np.ndarray, list[Event]]:
         """Advance the missions to ``t`` given ``positions`` (N, 3); return goals (N, 3) and events."""
         cfg = self.config
         events: list[Event] = []
-        rows = np.arange(len(self.names))
-        target_pos = np.zeros((len(self._target_names), 3))
-        target_done = np.zeros(len(self._target_names), dtype=bool)
-        for j, name in enumerate(self._target_names):
-            target_pos[j] = self._targets[name].position(t)
-            target_done[j] = self._targets[name].finished(t)
+        states = self.states
+        # the masks below are counted before they are used: on most ticks nothing changes, and then nothing is done
+        offset = positions - self._current
+        squared = np.add.reduce(offset * offset, axis=1)
+        # no drone inside the arrival sphere (widened for the rounding of the square root): none has arrived
+        if np.count_nonzero(squared <= self._arrival_sq):
+            # np.linalg.norm's own arithmetic (sqrt of add.reduce of squares)
+            reached = (states == _FLYING) & (np.sqrt(squared) <= cfg.arrival_radius_m)
+            if np.count_nonzero(reached):
+                self._next_goals(tick, t, reached, events)
 
-        flying = self.states == State.FLYING
-        current = self._goal_table[rows, np.minimum(self.goal_index, self._goal_table.shape[1] - 1)]
-        reached = flying & (np.linalg.norm(positions - current, axis=1) <= cfg.arrival_radius_m)
-        for i in np.flatnonzero(reached):
-            events.append(self._event(tick, t, "goal_reached", i,
-                                      f"goal {self.goal_index[i] + 1}/{self.n_goals[i]}"))
-        self.goal_index[reached] += 1
-        finished = reached & (self.goal_index >= self.n_goals)
-        self.states[finished] = State.HOVERING
-        self._hover_until[finished] = t + cfg.hover_s
+        if t >= self._next_landing_s:
+            land_now = (states == _HOVERING) & self._not_follower & (t >= self._hover_until)
+            for i in np.flatnonzero(land_now):
+                events.append(self._event(tick, t, "landing", i, "mission complete"))
+            states[land_now] = State.LANDING
 
-        land_now = (self.states == State.HOVERING) & ~self.is_follower & (t >= self._hover_until)
-        for i in np.flatnonzero(land_now):
-            events.append(self._event(tick, t, "landing", i, "mission complete"))
-        self.states[land_now] = State.LANDING
+        landing = states == _LANDING
+        if np.count_nonzero(landing):
+            touched = landing & (positions[:, 2] <= cfg.landed_height_m)
+            for i in np.flatnonzero(touched):
+                events.append(self._event(tick, t, "landed", i, f"z = {positions[i, 2]:.3f} m"))
+            states[touched] = State.LANDED
 
-        touched = (self.states == State.LANDING) & (positions[:, 2] <= cfg.landed_height_m)
-        for i in np.flatnonzero(touched):
-            events.append(self._event(tick, t, "landed", i, f"z = {positions[i, 2]:.3f} m"))
-        self.states[touched] = State.LANDED
-
-        goals = self._goal_table[rows, np.minimum(self.goal_index, self._goal_table.shape[1] - 1)]
-        if self.is_follower.any():
-            follow = self._follow_index[self.is_follower]
-            goals[self.is_follower] = target_pos[follow]
-            distance = np.linalg.norm(positions[self.is_follower] - target_pos[follow], axis=1)
+        goals = self._current.copy()
+        if len(self._followers):
+            target_pos = np.zeros((len(self._target_names), 3))
+            target_done = np.zeros(len(self._target_names), dtype=bool)
+            for j, name in enumerate(self._target_names):
+                target_pos[j] = self._targets[name].position(t)
+                target_done[j] = self._targets[name].finished(t)
+            follow = self._follower_targets
+            goals[self._followers] = target_pos[follow]
+            distance = np.linalg.norm(positions[self._followers] - target_pos[follow], axis=1)
             done = np.zeros(len(self.names), dtype=bool)
-            done[self.is_follower] = ((self.states[self.is_follower] == State.FOLLOWING)
-                                      & target_done[follow] & (distance <= cfg.follow_radius_m))
+            done[self._followers] = ((states[self._followers] == _FOLLOWING)
+                                     & target_done[follow] & (distance <= cfg.follow_radius_m))
             for i in np.flatnonzero(done):
                 events.append(self._event(tick, t, "follow_done", i, "target stopped, drone within follow radius"))
-            self.states[done] = State.HOVERING
+            states[done] = State.HOVERING
         return goals, events
 
     def land(self, mask: np.ndarray) -> np.ndarray:
@@ -295,7 +330,10 @@ class Missions:
 
     def terminal(self) -> np.ndarray:
         """(N,) True where a drone's mission is over: landed, or a follower done at a stopped target."""
-        return (self.states == State.LANDED) | (self.is_follower & (self.states == State.HOVERING))
+        landed = self.states == _LANDED
+        if not len(self._followers):
+            return landed
+        return landed | (self.is_follower & (self.states == _HOVERING))
 
 
 # -------------------------------------------------------------------- contacts
@@ -312,6 +350,18 @@ class Contacts:
     outside: np.ndarray      # (..., N) bool, outside the arena bounds
 
 
+def _pairs(positions: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centre distances (..., N, N) m (inf on the diagonal) of ``positions`` (..., N, 3), and the pairs closer
+    than the sum of their ``radii`` (N,) m."""
+    n = positions.shape[-2]
+    offset = positions[..., :, None, :] - positions[..., None, :, :]
+    # np.linalg.norm's own arithmetic (sqrt of add.reduce of squares) without its overhead
+    separation = np.sqrt(np.add.reduce(offset * offset, axis=-1))
+    diagonal = np.arange(n)
+    separation[..., diagonal, diagonal] = np.inf
+    return separation, separation < radii[:, None] + radii[None, :]
+
+
 def contacts(positions: np.ndarray, radii: np.ndarray, bounds: np.ndarray,
              clearance: Callable[[np.ndarray], np.ndarray] | None,
              landed: np.ndarray | None = None) -> Contacts:
@@ -326,23 +376,22 @@ def contacts(positions: np.ndarray, radii: np.ndarray, bounds: np.ndarray,
     """
     positions = np.asarray(positions, dtype=float)
     radii = np.asarray(radii, dtype=float)
-    n = positions.shape[-2]
-    separation = np.linalg.norm(positions[..., :, None, :] - positions[..., None, :, :], axis=-1)
-    separation = np.where(np.eye(n, dtype=bool), np.inf, separation)
-    pair = separation < radii[:, None] + radii[None, :]
+    separation, pair = _pairs(positions, radii)
     if clearance is None:
         gap = np.full(positions.shape[:-1], np.inf)
+        building = np.zeros(positions.shape[:-1], dtype=bool)   # nothing is closer than an infinite gap
     else:
         gap = np.asarray(clearance(positions.reshape(-1, 3)), dtype=float).reshape(positions.shape[:-1])
+        building = gap < radii
     bounds = np.asarray(bounds, dtype=float)
     low = positions < bounds[0]
     ground = positions[..., 2] < 0.0
     if landed is not None:
-        landed = np.asarray(landed, dtype=bool)
-        low[..., 2] &= ~landed
-        ground &= ~landed
-    outside = np.any(low | (positions > bounds[1]), axis=-1)
-    return Contacts(separation, gap, pair, gap < radii, ground, outside)
+        airborne = ~np.asarray(landed, dtype=bool)
+        low[..., 2] &= airborne
+        ground &= airborne
+    outside = np.logical_or.reduce(low | (positions > bounds[1]), axis=-1)   # np.any, without its overhead
+    return Contacts(separation, gap, pair, building, ground, outside)
 
 
 class ContactMonitor:
@@ -351,36 +400,116 @@ class ContactMonitor:
     Event kinds: ``collision_drone`` (two drones closer than the sum of their
     radii), ``collision_building`` (closer than the radius to a building),
     ``collision_ground`` (below z = 0), ``geofence_breach`` (outside the arena).
+
+    Flags come from :func:`contacts`, so the log's events agree with the
+    report.  With ``clearance_bound`` (points (m, 3) -> a cheap lower bound
+    (m,) of the clearance, m), ticks that surely have no contact skip it:
+
+    * at a tick with no contact, each drone gets a *room*: how far it may
+      move before it could come within its radius of a building (the bound,
+      or the exact clearance where the bound is too low, less the radius) or
+      of another drone (half the spare separation, as both may move), less
+      :data:`CLEARANCE_BOUND_SLACK_M` for rounding;
+    * a later tick where every drone has moved less than its room since, and
+      all are inside the arena at or above z = 0, has no contact either (a
+      distance changes no faster than the points move): nothing is computed.
+
+    ``clearance`` must return the clearance, or a lower bound of it where it
+    is at least the radius (as :class:`pgflow_cli.sim.NearClearance` does).
+    Without ``clearance_bound`` and with buildings, every tick runs
+    :func:`contacts` in full.
     """
 
     def __init__(self, names: Sequence[str], radii: np.ndarray, bounds: np.ndarray,
-                 clearance: Callable[[np.ndarray], np.ndarray] | None):
+                 clearance: Callable[[np.ndarray], np.ndarray] | None,
+                 clearance_bound: Callable[[np.ndarray], np.ndarray] | None = None):
         self.names = tuple(names)
         self.radii = np.asarray(radii, dtype=float)
         self.bounds = np.asarray(bounds, dtype=float)
         self.clearance = clearance
+        self.clearance_bound = clearance_bound
         n = len(self.names)
+        self._skips = clearance is None or clearance_bound is not None
+        self._building_floor = self.radii + CLEARANCE_BOUND_SLACK_M               # (N,) m
+        self._pair_floor = self.radii[:, None] + self.radii[None, :] + CLEARANCE_BOUND_SLACK_M   # (N, N) m
+        # inside this box nothing is outside the arena or below the ground
+        self._inner_low = self.bounds[0].copy()
+        self._inner_low[2] = max(self._inner_low[2], 0.0)
+        self._room = np.full(n, -np.inf)   # (N,) m each drone may move from _room_at with no contact (none yet)
+        self._room_at = np.zeros((n, 3))   # (N, 3) m
         self._pair = np.zeros((n, n), dtype=bool)
-        self._flags = {kind: np.zeros(n, dtype=bool)
-                       for kind in ("collision_building", "collision_ground", "geofence_breach")}
+        no_flags = np.zeros(n, dtype=bool)
+        no_flags.flags.writeable = False
+        self._no_flags = dict.fromkeys(_CONTACT_KINDS, no_flags)   # never changed: a new dict replaces it
+        self._flags = self._no_flags
+        self._no_action = np.zeros(n, dtype=np.int8)
+        self._no_action.flags.writeable = False   # shared by every response
+
+    def _inside(self, positions: np.ndarray) -> bool:
+        """True when all ``positions`` (N, 3) are inside the arena at or above z = 0 (NaN is not)."""
+        inside = (positions >= self._inner_low) & (positions <= self.bounds[1])
+        return np.count_nonzero(inside) == inside.size
+
+    def _keep_room(self, positions: np.ndarray, clearance_low: np.ndarray, separation: np.ndarray) -> None:
+        """Rooms at ``positions`` (N, 3) from a lower bound of each drone's clearance (N,) and the distances (N, N)."""
+        pair_room = 0.5 * np.minimum.reduce(separation - self._pair_floor, axis=1, initial=np.inf)
+        self._room = np.minimum(clearance_low - self._building_floor, pair_room)
+        self._room_at = positions.copy()
 
     def check(self, view: TickView) -> SafetyResponse:
-        c = contacts(view.positions, self.radii, self.bounds, self.clearance, view.states == State.LANDED)
+        positions = np.asarray(view.positions, dtype=float)
+        if self._skips:
+            moved = positions - self._room_at
+            moved = np.sqrt(np.add.reduce(moved * moved, axis=1))
+            if np.count_nonzero(moved < self._room) == len(moved) and self._inside(positions):
+                return SafetyResponse(self._no_action, ())   # the flags are all False, as at the room's tick
+            self._room[:] = -np.inf
+            separation, pair = _pairs(positions, self.radii)
+            low = np.full(len(positions), np.inf) if self.clearance is None else self.clearance_bound(positions)
+            clear = np.count_nonzero(low >= self._building_floor) == len(low)
+            if clear and not np.count_nonzero(pair) and self._inside(positions):
+                self._pair, self._flags = pair, self._no_flags   # what contacts() would give: no flag at all
+                self._keep_room(positions, low, separation)
+                return SafetyResponse(self._no_action, ())
+            c = contacts(positions, self.radii, self.bounds, None if clear else self.clearance,
+                         view.states == _LANDED)
+            if not clear:
+                low = np.fmax(low, c.clearance)   # fmax: where the bound is NaN (a lost pose) the clearance decides
+        else:
+            c = contacts(positions, self.radii, self.bounds, self.clearance, view.states == _LANDED)
         events: list[Event] = []
-        for i, j in zip(*np.nonzero(np.triu(c.pair & ~self._pair, 1))):
-            events.append(Event(view.t, view.tick, "collision_drone", (self.names[i], self.names[j]),
-                                f"{c.separation[i, j]:.3f} m apart"))
+        # flags are counted before anything else: on most ticks none is set, and then nothing is new
+        any_flag = np.count_nonzero(c.pair) > 0
+        if any_flag:
+            for i, j in zip(*np.nonzero(np.triu(c.pair & ~self._pair, 1))):
+                events.append(Event(view.t, view.tick, "collision_drone", (self.names[i], self.names[j]),
+                                    f"{c.separation[i, j]:.3f} m apart"))
         self._pair = c.pair
-        details = {
-            "collision_building": (c.building, lambda i: f"clearance {c.clearance[i]:.3f} m"),
-            "collision_ground": (c.ground, lambda i: f"z = {view.positions[i, 2]:.3f} m"),
-            "geofence_breach": (c.outside, lambda i: "at ({:.2f}, {:.2f}, {:.2f}) m".format(*view.positions[i])),
-        }
-        for kind, (flags, detail) in details.items():
-            for i in np.flatnonzero(flags & ~self._flags[kind]):
-                events.append(Event(view.t, view.tick, kind, (self.names[i],), detail(i)))
-            self._flags[kind] = flags
-        return SafetyResponse(np.zeros(len(self.names), dtype=np.int8), tuple(events))
+        flags_now = dict(zip(_CONTACT_KINDS, (c.building, c.ground, c.outside)))
+        for kind, flags in flags_now.items():
+            if np.count_nonzero(flags):
+                any_flag = True
+                for i in np.flatnonzero(flags & ~self._flags[kind]):
+                    events.append(Event(view.t, view.tick, kind, (self.names[i],), _contact_detail(kind, i, c, view)))
+        self._flags = flags_now
+        if self._skips and not any_flag:
+            self._keep_room(positions, low, c.separation)
+        return SafetyResponse(self._no_action, tuple(events))
+
+
+# the per-drone contact event kinds, in the order their events are recorded within a tick
+_CONTACT_KINDS = ("collision_building", "collision_ground", "geofence_breach")
+#: m: a clearance bound within this of a drone's radius does not rule out a contact (it absorbs rounding)
+CLEARANCE_BOUND_SLACK_M = 1e-9
+
+
+def _contact_detail(kind: str, i: int, c: Contacts, view: TickView) -> str:
+    """The detail text of drone ``i``'s contact event of ``kind``."""
+    if kind == "collision_building":
+        return f"clearance {c.clearance[i]:.3f} m"
+    if kind == "collision_ground":
+        return f"z = {view.positions[i, 2]:.3f} m"
+    return "at ({:.2f}, {:.2f}, {:.2f}) m".format(*view.positions[i])
 
 
 # ------------------------------------------------------------------------ loop
@@ -444,12 +573,23 @@ class Loop:
 
     def run(self, duration_s: float) -> LoopResult:
         """Run ticks 0, 1, ... until every mission is over or loop time passes ``duration_s``."""
+        # a law with a threads() context (pgflow_cli.guidance.Guidance) caps its BLAS threads once for the
+        # whole run instead of once per tick
+        threads = getattr(self.guidance, "threads", None)
+        with threads() if threads is not None else contextlib.nullcontext():
+            return self._run(duration_s)
+
+    def _run(self, duration_s: float) -> LoopResult:
         dt = 1.0 / self.rate_hz
         last_tick = math.floor(duration_s * self.rate_hz + _TICK_SLACK)
         timing = LoopTiming()
         all_events: list[Event] = []
         start = self.clock.now() if self.clock is not None else 0.0
         n = len(self.names)
+        no_action = np.zeros(n, dtype=np.int8)
+        no_action.flags.writeable = False   # every tick's starting point: monitors' answers combine into new arrays
+        no_invalid = np.zeros(n, dtype=bool)
+        no_invalid.flags.writeable = False
         tick, t, reason = 0, 0.0, "duration"
         for tick in range(last_tick + 1):
             t = tick / self.rate_hz
@@ -467,20 +607,29 @@ class Loop:
             states = self.missions.states.copy()
             view = TickView(tick, t, self.names, positions, np.asarray(poses.velocities, dtype=float),
                             np.asarray(poses.ages, dtype=float), states, goals)
-            actions = np.zeros(n, dtype=np.int8)
+            # requests and invalid commands are rare: they are looked for first, and handled only when there are some
+            actions = no_action
             for monitor in self.monitors:
                 response = monitor.check(view)
-                actions = np.maximum(actions, response.actions)
+                if np.count_nonzero(response.actions):
+                    actions = np.maximum(actions, response.actions)
                 events.extend(response.events)
-            self.missions.land(actions == Action.LAND)
+            acting = actions is not no_action
+            if acting:
+                self.missions.land(actions == Action.LAND)
             states = self.missions.states.copy()
-            is_guided = (states == State.FLYING) | (states == State.FOLLOWING)
-            invalid = is_guided & ~np.all(np.isfinite(guided), axis=1)
-            for i in np.flatnonzero(invalid):
-                events.append(Event(t, tick, "guidance_invalid", (self.names[i],), "non-finite command: holding"))
-            hold = is_guided & ((actions == Action.HOLD) | invalid)
-            states[hold] = State.HOLDING
-            commands = np.where((is_guided & ~hold)[:, None], guided, 0.0)
+            is_guided = (states == _FLYING) | (states == _FOLLOWING)
+            invalid = no_invalid
+            if not math.isfinite(np.add.reduce(guided, axis=None)):   # a finite sum has no NaN or inf in it
+                invalid = is_guided & ~np.logical_and.reduce(np.isfinite(guided), axis=1)
+                for i in np.flatnonzero(invalid):
+                    events.append(Event(t, tick, "guidance_invalid", (self.names[i],), "non-finite command: holding"))
+            send = is_guided
+            if acting or invalid is not no_invalid:
+                hold = is_guided & ((actions == Action.HOLD) | invalid)
+                states[hold] = State.HOLDING
+                send = is_guided & ~hold
+            commands = np.where(send[:, None], guided, 0.0)
             t4 = time.perf_counter()
             self.sink.send(t, commands, states)
             t5 = time.perf_counter()
@@ -507,7 +656,7 @@ class Loop:
             timing.max_tick = max(timing.max_tick, t6 - t0)
             if self.on_tick is not None:
                 self.on_tick(t)
-            if self.missions.terminal().all():
+            if np.count_nonzero(self.missions.terminal()) == n:
                 reason = "done"
                 break
         return LoopResult(tick + 1, t, reason, tuple(all_events), timing)
@@ -517,20 +666,23 @@ def scenario_loop(scenario, *, source: PoseSource, sink: CommandSink, guidance: 
                   targets: Mapping[str, object], clearance: Callable[[np.ndarray], np.ndarray] | None,
                   monitors: Sequence[SafetyMonitor] = (), recorder: FlightRecorder | None = None,
                   clock: Clock | None = None, mission: MissionConfig | None = None,
-                  on_tick: Callable[[float], None] | None = None) -> Loop:
+                  on_tick: Callable[[float], None] | None = None,
+                  clearance_bound: Callable[[np.ndarray], np.ndarray] | None = None) -> Loop:
     """The loop for a scenario's drones and missions: what ``sim`` and ``fly`` both run.
 
     The :class:`ContactMonitor` (collisions, geofence) always runs first;
     ``monitors`` (fly's mocap watchdog, geofence response, Ctrl-C ...) run
     after it.  ``targets`` maps target names to tracks
     (:func:`pgflow_cli.sim.targets_from_scenario`); ``clearance`` is the
-    building clearance function, or None without buildings.
+    building clearance function, or None without buildings, and
+    ``clearance_bound`` an optional cheap lower bound of it that lets the
+    contact check skip it on ticks far from every building.
     """
     names = [d.name for d in scenario.drones]
     starts = np.array([d.start for d in scenario.drones], dtype=float)
     missions = Missions(names, starts, [d.goals or () for d in scenario.drones], [d.follow for d in scenario.drones],
                         targets, mission or MissionConfig.from_scenario(scenario))
     contact = ContactMonitor(names, np.array([d.radius for d in scenario.drones]),
-                             np.array(scenario.arena.bounds, dtype=float), clearance)
+                             np.array(scenario.arena.bounds, dtype=float), clearance, clearance_bound)
     return Loop(names, source, sink, guidance, missions, scenario.guidance.rate_hz, monitors=(contact, *monitors),
                 recorder=recorder, clock=clock, on_tick=on_tick)

@@ -40,6 +40,13 @@ _TINY = 1e-300
 _MINIMUM_CHUNK = 64
 # loop times are k / rate_hz: comparisons of such times absorb their rounding
 _TIME_SLACK_S = 1e-9
+# State codes as plain ints: an IntEnum member lookup costs more than the array compare it feeds
+_LANDING, _LANDED = int(State.LANDING), int(State.LANDED)
+# a vector (3,) whose largest |component| is at most this times a limit has a norm, as computed, within the limit
+# (sqrt(3) from the largest component to the norm; 1e-12 covers the rounding of the norm and of the limit)
+_NORM_WITHIN = (1.0 - 1e-12) / math.sqrt(3.0)
+# hull face normals are merged when equal to this many decimals (the triangles of one flat face)
+_PLANE_DECIMALS = 9
 
 
 @dataclass(frozen=True)
@@ -67,15 +74,21 @@ class TelloDynamics:
         position = np.asarray(position, dtype=float)
         velocity = np.asarray(velocity, dtype=float)
         command = np.asarray(command, dtype=float)
-        speed = np.linalg.norm(command, axis=-1, keepdims=True)
-        command = command * np.minimum(1.0, self.max_speed_mps / np.maximum(speed, _TINY))
+        # Within the speed limit the clip factor is exactly 1.0, and below the acceleration limit np.where picks
+        # the lag step everywhere: both are skipped when the largest component shows it (_NORM_WITHIN), and
+        # otherwise decided on the norms, with np.linalg.norm's own arithmetic (sqrt of add.reduce of squares).
+        if not np.maximum.reduce(np.abs(command), axis=None, initial=0.0) <= self.max_speed_mps * _NORM_WITHIN:
+            speed = np.sqrt(np.add.reduce(command * command, axis=-1, keepdims=True))
+            command = command * np.minimum(1.0, self.max_speed_mps / np.maximum(speed, _TINY))
         decay = math.exp(-dt_s / self.tau_s)
         dv = (command - velocity) * (1.0 - decay)
-        dv_norm = np.linalg.norm(dv, axis=-1, keepdims=True)
         dv_max = self.max_accel_mps2 * dt_s
+        lag_step = command * dt_s + (velocity - command) * (self.tau_s * (1.0 - decay))
+        if np.maximum.reduce(np.abs(dv), axis=None, initial=0.0) <= dv_max * _NORM_WITHIN:
+            return position + lag_step, velocity + dv
+        dv_norm = np.sqrt(np.add.reduce(dv * dv, axis=-1, keepdims=True))
         limited = dv_norm > dv_max
         dv_limited = dv * (dv_max / np.maximum(dv_norm, _TINY))
-        lag_step = command * dt_s + (velocity - command) * (self.tau_s * (1.0 - decay))
         accel_step = (velocity + 0.5 * dv_limited) * dt_s
         new_position = position + np.where(limited, accel_step, lag_step)
         return new_position, velocity + np.where(limited, dv_limited, dv)
@@ -109,11 +122,17 @@ class SimulatedDrones:
         self.velocities = np.zeros_like(starts)
         self._commands = np.zeros_like(starts)
         self._states = np.full(len(starts), State.FLYING, dtype=np.int8)
+        self._states_key = self._states.tobytes()
+        self._landing = np.zeros(len(starts), dtype=bool)   # (N,) flown down by the land manoeuvre
+        self._any_landing = False
         self._time = 0.0
         self._rng = np.random.default_rng(seed)
-        # (time, positions, velocities) of the true state, oldest first, for the mocap latency
+        # (time, positions, velocities) of the true state, oldest first, for the mocap latency; the arrays are
+        # never changed in place (each physics step makes new ones), so they are kept without a copy
         self._history: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
-        self._history.append((0.0, self.positions.copy(), self.velocities.copy()))
+        self._history.append((0.0, self.positions, self.velocities))
+        self._age = math.nan                  # the age of the last poses, s, and its (read-only) array
+        self._ages = np.full(len(starts), math.nan)
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, seed: int | None = None) -> "SimulatedDrones":
@@ -138,15 +157,28 @@ class SimulatedDrones:
         positions = seen_pos.copy()
         if self.config.noise_std_m > 0:
             positions += self._rng.normal(0.0, self.config.noise_std_m, positions.shape)
-        ages = np.full(len(positions), t - seen_time)
-        return Poses(positions, seen_vel.copy(), ages)
+        age = t - seen_time
+        if age != self._age or math.copysign(1.0, age) != math.copysign(1.0, self._age):
+            self._age = age
+            self._ages = np.full(len(positions), age)
+            self._ages.flags.writeable = False   # handed out again while the age stays the same
+        return Poses(positions, seen_vel.copy(), self._ages)
 
     # --------------------------------------------------------------- CommandSink
 
     def send(self, t: float, commands: np.ndarray, states: np.ndarray) -> None:
         """Hold ``commands`` (N, 3) m/s until the next ``poses``; ``states`` (N,) are State codes."""
-        self._commands = np.array(commands, dtype=float).reshape(self.positions.shape)
-        self._states = np.asarray(states, dtype=np.int8).copy()
+        commands = np.array(commands, dtype=float)   # a copy: the caller may reuse its array
+        self._commands = commands if commands.shape == self.positions.shape else commands.reshape(self.positions.shape)
+        states = np.asarray(states, dtype=np.int8)
+        key = states.tobytes()
+        if key != self._states_key:   # states rarely change from one tick to the next
+            self._states, self._states_key = states.copy(), key
+            # the land manoeuvre is the drone's own: it goes on to the ground even once the loop says landed
+            self._landing = (self._states == _LANDING) | (self._states == _LANDED)
+            self._any_landing = np.count_nonzero(self._landing) > 0
+        if self._any_landing:
+            self._commands[self._landing] = (0.0, 0.0, -self.config.land_speed_mps)
 
     # ------------------------------------------------------------------ physics
 
@@ -159,19 +191,16 @@ class SimulatedDrones:
         for _ in range(steps):
             self._step(h)
         self._time = t
-        self._history.append((t, self.positions.copy(), self.velocities.copy()))
+        self._history.append((t, self.positions, self.velocities))
 
     def _step(self, h: float) -> None:
-        # the land manoeuvre is the drone's own: it goes on to the ground even once the loop says landed
-        landing = (self._states == State.LANDING) | (self._states == State.LANDED)
-        command = self._commands.copy()
-        command[landing] = (0.0, 0.0, -self.config.land_speed_mps)
-        positions, velocities = self.dynamics.step(self.positions, self.velocities, command, h)
-        on_ground = landing & (positions[:, 2] <= 0.0)
-        # landing ends on the ground; anything else below z = 0 is a crash, for the loop to record
-        positions[on_ground] = self.positions[on_ground]
-        positions[on_ground, 2] = 0.0
-        velocities[on_ground] = 0.0
+        positions, velocities = self.dynamics.step(self.positions, self.velocities, self._commands, h)
+        if self._any_landing:
+            on_ground = self._landing & (positions[:, 2] <= 0.0)
+            # landing ends on the ground; anything else below z = 0 is a crash, for the loop to record
+            positions[on_ground] = self.positions[on_ground]
+            positions[on_ground, 2] = 0.0
+            velocities[on_ground] = 0.0
         self.positions, self.velocities = positions, velocities
 
 
@@ -344,6 +373,26 @@ def building_clearance(meshes: Sequence, reach_m: float | None = None) -> Cleara
     return ClearanceField([m.mesh for m in meshes])
 
 
+def _bounding_planes(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals (p, 3) and offsets (p,) m of half-spaces n . x <= d that hold the whole ``mesh``.
+
+    The planes are the faces of its convex hull and of its axis-aligned box;
+    each offset is the mesh's own largest vertex height, so every vertex (and
+    so the closed mesh) is inside every half-space whatever the hull's rounding.
+    """
+    vertices = np.asarray(mesh.vertices, dtype=float)
+    normals = [np.eye(3), -np.eye(3)]
+    try:
+        normals.append(np.asarray(mesh.convex_hull.face_normals, dtype=float))
+    except RuntimeError as exc:  # qhull refuses flat point sets (QhullError): the box planes still bound them
+        log.debug("no convex hull for a clearance bound (%s); using the bounding box", exc)
+    normals = np.unique(np.round(np.concatenate(normals), _PLANE_DECIMALS), axis=0)
+    length = np.linalg.norm(normals, axis=1)
+    keep = length > 0.5  # a degenerate hull face has a zero normal
+    normals = normals[keep] / length[keep, None]
+    return normals, (vertices @ normals.T).max(axis=0)
+
+
 class NearClearance:
     """Building clearance that is exact near the buildings and a cheap lower bound elsewhere.
 
@@ -352,7 +401,8 @@ class NearClearance:
     so every answer below ``reach_m`` is exact, and an answer at or above it
     guarantees at least that much room.  Exact distances come from one
     :class:`pgflow_cli.geometry.ClearanceField` per building, evaluated only
-    for the points near it.
+    for the points near it.  :meth:`lower_bound` is a cheaper bound still
+    (no exact distance at all), for checks that can do with less.
     """
 
     def __init__(self, meshes: Sequence, reach_m: float):
@@ -362,6 +412,28 @@ class NearClearance:
         self._low = np.array([m.bounds[0] for m in meshes], dtype=float)    # (B, 3)
         self._high = np.array([m.bounds[1] for m in meshes], dtype=float)
         self._fields = [ClearanceField([m]) for m in meshes]
+        planes = [_bounding_planes(m) for m in meshes] or [(np.zeros((0, 3)), np.zeros(0))]
+        self._plane_normals = np.concatenate([n for n, _ in planes]).T.copy()   # (3, P) unit outward normals
+        self._plane_offsets = np.concatenate([d for _, d in planes])             # (P,) m
+        self._plane_starts = np.cumsum([0] + [len(d) for _, d in planes[:-1]])   # (B,) first plane of each building
+
+    def lower_bound(self, points: np.ndarray) -> np.ndarray:
+        """points (m, 3) -> (m,) a cheap lower bound of the clearance (m) at any distance (+inf without buildings).
+
+        Each building lies inside the convex polytope of its convex hull's and
+        bounding box's face planes, so the largest signed plane distance
+        (the polytope's own signed distance inside it, a lower bound of it
+        outside) never exceeds the distance to the building: one matrix
+        product for all buildings.  Rounding may lift it by ~1e-15 m per metre
+        of coordinates, which a caller's slack must absorb; it is tight off
+        the hull's faces, loose at its edges and corners and inside openings.
+        """
+        points = np.atleast_2d(np.asarray(points, dtype=float))
+        if not len(self._fields):
+            return np.full(len(points), np.inf)
+        height = points @ self._plane_normals
+        height -= self._plane_offsets
+        return np.maximum.reduceat(height, self._plane_starts, axis=1).min(axis=1)
 
     def _box_distance(self, points: np.ndarray) -> np.ndarray:
         """(m, B) signed distance of points (m, 3) to each building's bounding box (negative inside).
@@ -442,6 +514,7 @@ def run_sim(scenario: Scenario, meshes: Sequence | None = None, *, duration_s: f
                    extra={"duration_s": duration_s, "realtime": realtime}) as recorder:
         loop = scenario_loop(scenario, source=drones, sink=drones, guidance=guidance,
                              targets=targets_from_scenario(scenario, clearance), clearance=clearance,
+                             clearance_bound=clearance.lower_bound if clearance is not None else None,
                              recorder=recorder, clock=WallClock() if realtime else None, mission=mission,
                              on_tick=on_tick)
         result = loop.run(duration_s)
