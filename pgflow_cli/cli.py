@@ -50,6 +50,7 @@ def _scene_tables(scene) -> list:
     from rich.box import SIMPLE_HEAD
     from rich.table import Table
 
+    from pgflow_cli.guidance import standoff
     from pgflow_cli.scenario import WaypointTarget
 
     scenario = scene.scenario
@@ -67,7 +68,11 @@ def _scene_tables(scene) -> list:
         buildings.add_row(mesh.names[0], " + ".join(mesh.shapes), str(len(mesh.mesh.faces)),
                           "yes" if mesh.mesh.is_watertight else "[red]no[/]", f"{mesh.mesh.volume:.3f}",
                           f"{mesh.min_thickness:.3g}", panel, ", ".join(mesh.names[1:]) or "-")
-    buildings.caption = f"{sum(len(mesh.mesh.faces) for mesh in scene.meshes)} panels in all"
+    guidance_panels = sum(len(mesh.mesh.faces) for mesh in scene.guidance_meshes)
+    flow_panel = scenario.guidance.flow_panel_size or scenario.guidance.panel_size
+    buildings.caption = (f"{sum(len(mesh.mesh.faces) for mesh in scene.meshes)} panels in all; guidance solves "
+                         f"{guidance_panels} panels of the bodies grown by {standoff(scenario):g} m "
+                         f"(panel size {flow_panel:g} m)")
 
     drones = Table(title="drones", **style)
     for column in ("name", "start", "goals / follow", "radius m", "tello", "rigid body"):
@@ -199,6 +204,7 @@ def sim(
     """
     import shlex
     import sys
+    import time
 
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -209,6 +215,7 @@ def sim(
     from pgflow_cli.scenario import ScenarioError, load_scene
     from pgflow_cli.sim import run_sim
 
+    started = time.perf_counter()
     try:
         scene = load_scene(scenario)
         guidance = Guidance.from_scenario(scene.scenario)
@@ -237,9 +244,13 @@ def sim(
         console.print(renderable)
     console.print(f"log: {run.folder / 'log.csv'}", highlight=False, soft_wrap=True)
     timing, ticks = run.result.timing, run.result.ticks
+    flown = ticks / scene.scenario.guidance.rate_hz                     # simulated seconds
+    whole = time.perf_counter() - started
     console.print(f"loop: {ticks} ticks, {1e3 * timing.total() / ticks:.2f} ms each (guidance "
                   f"{1e3 * timing.guidance / ticks:.2f}, rest {1e3 * (timing.total() - timing.guidance) / ticks:.2f}), "
-                  f"{timing.total():.2f} s" + (f", {timing.overruns} overruns" if realtime else ""),
+                  f"{timing.total():.2f} s: {flown / max(timing.total(), 1e-9):.0f}x real time; with loading, "
+                  f"set-up, log and report {whole:.2f} s: {flown / whole:.0f}x"
+                  + (f", {timing.overruns} overruns" if realtime else ""),
                   highlight=False, soft_wrap=True)
     if plot is not None:
         try:

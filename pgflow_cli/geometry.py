@@ -1092,11 +1092,13 @@ def scene_meshes(scenario: "Scenario", standoff_m: float = 0.0) -> tuple[Buildin
     fuse into one solid raises :class:`GeometryError` naming its buildings.
     Results are in scenario order (a group at its first building) and cached
     per scenario: treat the meshes as read-only.  With ``standoff_m`` > 0 the
-    buildings are first :func:`grown` by it (the bodies guidance solves for);
-    grown buildings that come to touch are fused like touching buildings.
+    buildings are first :func:`grown` by it (the bodies guidance solves for,
+    meshed at guidance.flow_panel_size where set); grown buildings that come
+    to touch are fused like touching buildings.
     """
     buildings = scenario.buildings
-    panel_size = scenario.guidance.panel_size
+    guidance = scenario.guidance
+    panel_size = (guidance.flow_panel_size or guidance.panel_size) if standoff_m > 0 else guidance.panel_size
     solids = [_world_solid(b, panel_size, scenario.base_dir, standoff_m) for b in buildings]
     parent = list(range(len(buildings)))
 

@@ -102,16 +102,46 @@ def standoff(scenario: "Scenario") -> float:
     return max(d.radius for d in scenario.drones) + scenario.guidance.standoff_margin
 
 
-def _surface_guard(triangles: np.ndarray, bodies) -> "ClearanceField":
-    """The signed-distance field of the guidance bodies (closed meshes; rebuilt from the triangles if not given)."""
-    import trimesh
+class _SurfaceGuard:
+    """The signed distance to the nearest guidance body, each body's field asked only near its convex hull.
 
-    from pgflow_cli.geometry import ClearanceField
+    bodies : closed meshes (rebuilt from the triangles (n, 3, 3), split into
+    connected parts, if None). A point is farther from a body than from its
+    convex hull, and at least as far from the hull as above any hull face's
+    plane, so one product over all hulls' planes rules out most bodies.
+    """
 
-    if bodies is None:
-        bodies = [trimesh.Trimesh(triangles.reshape(-1, 3), np.arange(3 * len(triangles)).reshape(-1, 3),
-                                  process=True)]
-    return ClearanceField(bodies)
+    def __init__(self, triangles: np.ndarray, bodies):
+        import trimesh
+
+        from pgflow_cli.geometry import ClearanceField
+
+        if bodies is None:
+            whole = trimesh.Trimesh(triangles.reshape(-1, 3), np.arange(3 * len(triangles)).reshape(-1, 3),
+                                    process=True)
+            bodies = whole.split(only_watertight=False)
+        self._fields = [ClearanceField([body]) for body in bodies]
+        hulls = [body.convex_hull for body in bodies]
+        # planes n . x = n . p of every hull face, as columns (n, -n . p) of one matrix, grouped by body
+        self._planes = np.concatenate([np.column_stack([h.face_normals, -np.einsum("fd,fd->f", h.face_normals,
+                                                                                      h.triangles[:, 0])])
+                                       for h in hulls]).T
+        self._first_plane = np.cumsum([0] + [len(h.faces) for h in hulls[:-1]])
+
+    def nearest(self, x: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rows, distance, outward): the points of x (N, 3) within ``reach`` of a body's hull, their signed
+        distance (k,) to the nearest such body (negative inside) and its outward direction (k, 3)."""
+        height = x @ self._planes[:3] + self._planes[3]                               # (N, hull faces)
+        close = np.maximum.reduceat(height, self._first_plane, axis=1) < reach        # (N, b)
+        rows = np.nonzero(close.any(axis=1))[0]
+        distance, outward = np.full(len(rows), np.inf), np.zeros((len(rows), 3))
+        close = close[rows]
+        for b in np.nonzero(close.any(axis=0))[0]:
+            at = np.nonzero(close[:, b])[0]
+            d, u = self._fields[b].nearest(x[rows[at]])
+            better = d < distance[at]
+            distance[at[better]], outward[at[better]] = d[better], u[better]
+        return rows, distance, outward
 
 
 def _body_boxes(triangles: np.ndarray) -> np.ndarray:
@@ -538,10 +568,10 @@ class Guidance:
         self.solver = None if self._response is None else self._response.solver
         self._cos_stall = np.cos(np.radians(config.stall_angle_deg))
         self._blas = None
+        self._pinned = False
         # the surface guard: centroid collocation leaks a little between collocation points, and a
         # drone that lags its command can cross a body's surface, inside which the flow is meaningless
-        self._guard = _surface_guard(tri, bodies) if len(tri) else None
-        self._guard_boxes = _body_boxes(tri) if len(tri) else None
+        self._guard = _SurfaceGuard(tri, bodies) if len(tri) else None
         log.debug("guidance: %d panels, %s solver, ground %s", len(panels), self.method,
                   "on" if config.ground else "off")
 
@@ -584,15 +614,26 @@ class Guidance:
         # thousands of vehicles in the scale mode: the pairwise arrays in float32
         return _Onsets(x, g, self.config, radii, SINGLE if self.method == "scale" else np.float64)
 
-    def _threads(self):
-        """A context capping the BLAS threads at guidance.blas_threads for one step (a no-op for null)."""
-        if self.config.blas_threads is None:
-            return contextlib.nullcontext()
+    @contextlib.contextmanager
+    def threads(self):
+        """A context capping the BLAS threads at guidance.blas_threads (a no-op for null).
+
+        Every step enters it; a loop that enters it once around all its steps
+        spares each step the cost of capping and restoring (about 60 us).
+        """
+        if self.config.blas_threads is None or self._pinned:
+            yield
+            return
         if self._blas is None:
             from threadpoolctl import ThreadpoolController
 
             self._blas = ThreadpoolController()
-        return self._blas.limit(limits=self.config.blas_threads, user_api="blas")
+        with self._blas.limit(limits=self.config.blas_threads, user_api="blas"):
+            self._pinned = True
+            try:
+                yield
+            finally:
+                self._pinned = False
 
     def flow(self, positions: np.ndarray, goals: np.ndarray, *, interact: bool = True) -> np.ndarray:
         """Total flow velocity at each vehicle.
@@ -607,7 +648,7 @@ class Guidance:
         Units: m/s for unit strength scales.
         """
         x, g = self._check(positions, goals, interact)
-        with self._threads():
+        with self.threads():
             return self._flow(x, g, interact)
 
     def _flow(self, x: np.ndarray, g: np.ndarray, interact: bool) -> np.ndarray:
@@ -640,7 +681,7 @@ class Guidance:
         so that z = 0 is never crossed. ``interact`` as in :meth:`flow`.
         """
         x, g = self._check(positions, goals, interact)
-        with self._threads():
+        with self.threads():
             return self.commands_from_flow(x, g, self._flow(x, g, interact))
 
     def commands_from_flow(self, positions: np.ndarray, goals: np.ndarray, flow: np.ndarray) -> np.ndarray:
@@ -693,10 +734,7 @@ class Guidance:
         within guard_distance of a body's bounding box are looked at closely.
         """
         guard = self.config.guard_distance
-        candidates = np.nonzero((_box_distance(x, self._guard_boxes) < guard).any(axis=1))[0]
-        if not len(candidates):
-            return command
-        distance, outward = self._guard.nearest(x[candidates])
+        candidates, distance, outward = self._guard.nearest(x, guard)
         inner = np.nonzero(distance < guard)[0]
         if not len(inner):
             return command

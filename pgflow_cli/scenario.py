@@ -114,6 +114,10 @@ class GuidanceConfig(_Model):
     arrival_radius: PositiveFloat = Field(0.15, description="a goal is reached within this distance, m")
     braking_distance: PositiveFloat = Field(0.5, description="speed ramps down linearly inside this distance of the goal, m")
     panel_size: PositiveFloat = Field(0.25, description="target edge length of building panels, m")
+    flow_panel_size: PositiveFloat | None = Field(
+        None, description="target edge length of the panels of the grown bodies guidance solves for, m; null: panel_size. "
+                          "Grown walls are thicker by twice the standoff, so they allow coarser panels, and the solve per "
+                          "step costs the square of their count")
     freestream: Point = Field((0.0, 0.0, 0.0), description="uniform onset flow, m/s")
     ground: bool = Field(True, description="treat z = 0 as a wall (method of images)")
     target_strength: PositiveFloat = Field(1.0, description="scale of the goal sink strength d^3 (paper Eq. 7)")
@@ -392,6 +396,7 @@ class Scene:
     scenario: Scenario
     meshes: tuple[BuildingMesh, ...]
     warnings: tuple[ScenarioWarning, ...]
+    guidance_meshes: tuple[BuildingMesh, ...] = ()   # the grown bodies guidance solves for
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -409,12 +414,12 @@ def load_scene(path: str | Path) -> Scene:
     """Like :func:`load_scenario`, also returning the meshes it built and the warnings."""
     source = _Source.read(Path(path))
     scenario = source.validate()
-    meshes = source.build_meshes(scenario)
+    meshes, grown = source.build_meshes(scenario)
     source.raise_first(_clearance_problems(scenario, meshes))
-    warnings = tuple(source.warning(loc, message) for loc, message in _risks(scenario, meshes))
+    warnings = tuple(source.warning(loc, message) for loc, message in _risks(scenario, meshes, grown))
     log.debug("%s: %d buildings in %d solids, %d drones, %d warnings", source.path, len(scenario.buildings),
               len(meshes), len(scenario.drones), len(warnings))
-    return Scene(scenario, meshes, warnings)
+    return Scene(scenario, meshes, warnings, grown)
 
 
 JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"  # what pydantic emits
@@ -560,16 +565,16 @@ class _Source:
         self.raise_first(_reference_problems(scenario))
         return scenario
 
-    def build_meshes(self, scenario: Scenario) -> tuple[BuildingMesh, ...]:
+    def build_meshes(self, scenario: Scenario) -> tuple[tuple[BuildingMesh, ...], tuple[BuildingMesh, ...]]:
+        """(the buildings' meshes, the grown bodies' meshes guidance solves for); openings must stay open."""
         from pgflow_cli import geometry
 
         from pgflow_cli.guidance import standoff
 
         try:
             meshes = geometry.scene_meshes(scenario)
-            if scenario.buildings:  # the grown bodies guidance solves for: openings must stay open
-                geometry.scene_meshes(scenario, standoff(scenario))
-            return meshes
+            grown = geometry.scene_meshes(scenario, standoff(scenario)) if scenario.buildings else ()
+            return meshes, grown
         except geometry.GeometryError as exc:
             raise self.error(_building_loc(scenario, exc), str(exc)) from None
 
@@ -853,8 +858,8 @@ def _clearance_problems(scenario: Scenario, meshes: tuple[BuildingMesh, ...]) ->
 
 # -------------------------------------------------------------------- warnings
 
-def _risks(scenario: Scenario, meshes: tuple[BuildingMesh, ...]) -> list[Problem]:
-    """Valid but risky choices, for ``pgflow check`` to show."""
+def _risks(scenario: Scenario, meshes: tuple[BuildingMesh, ...], grown: tuple[BuildingMesh, ...]) -> list[Problem]:
+    """Valid but risky choices, for ``pgflow check`` to show (``grown``: the bodies guidance solves for)."""
     import numpy as np
 
     guidance = scenario.guidance
@@ -872,10 +877,10 @@ def _risks(scenario: Scenario, meshes: tuple[BuildingMesh, ...]) -> list[Problem
                                "no flying over it"))
         if np.any(lower[:2] < low[:2]) or np.any(upper[:2] > high[:2]):
             risks.append((loc, "it reaches outside the arena bounds"))
-    panels = sum(len(mesh.mesh.faces) for mesh in meshes)
+    panels = sum(len(mesh.mesh.faces) for mesh in grown)
     if panels > MANY_PANELS:
-        risks.append((("buildings",), f"{panels} panels in all: the O(n^2) solve per step will be slow; "
-                                      "raise guidance.panel_size"))
+        risks.append((("buildings",), f"guidance solves {panels} panels: the O(n^2) solve per step will be slow; "
+                                      "raise guidance.flow_panel_size"))
     if guidance.speed > TELLO_INDOOR_SPEED_MPS:
         risks.append((("guidance", "speed"), f"{guidance.speed:g} m/s is fast for a Tello indoors "
                                              f"(keep to {TELLO_INDOOR_SPEED_MPS:g} m/s or less)"))

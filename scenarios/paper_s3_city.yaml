@@ -9,8 +9,11 @@ name: paper-s3-city
 arena:
   bounds: [[-4.5, -4.5, 0], [4.5, 4.5, 4]]
   mocap: {server: 192.168.1.240, local: 192.168.1.100, multicast: true, up_axis: y}
-# 0.3 m panels (the gate's thickness) keep the six buildings under 2000 panels: the solve is O(n^2) per step
-guidance: {rate_hz: 40, speed: 0.5, arrival_radius: 0.15, panel_size: 0.3, ground: true}
+# 0.3 m panels resolve the gate's 0.3 m walls; guidance solves the bodies grown by 0.25 m, whose walls are
+# 0.8 m thick, at 0.5 m panels: 1154 panels instead of 2598 (the solve per step costs their square). Measured
+# over this flight against 0.15 m flow panels: median command direction 0.37 deg off (0.21 at 0.3 m panels),
+# and the same paths, clearances and separations to within 1.5 cm
+guidance: {rate_hz: 40, speed: 0.5, arrival_radius: 0.15, panel_size: 0.3, flow_panel_size: 0.5, ground: true}
 buildings:
   # the gate stands across red's diagonal path; yaw 135 turns its passage to run northwest
   - {name: gate, shape: gate, width: 1.4, height: 1.6, thickness: 0.3, depth: 0.4, center: [1.6, -1.6, 0], yaw_deg: 135}

@@ -330,3 +330,51 @@ def test_surface_guard_removes_the_inward_component_and_pushes_out_from_inside()
     np.testing.assert_allclose(pushed, [[-0.5, 0.0, 0.0]], atol=1e-12)  # full speed out at guard depth
     far = np.array([[face_x - 0.5, 0.0, 0.6]])
     np.testing.assert_array_equal(guidance._guarded(far, inward.copy(), np.array([0.5])), inward)
+
+
+def test_surface_guard_finds_the_nearest_body_as_one_field_over_all_bodies_does():
+    # a gate (non-convex: its opening is inside the hull), a box and a cylinder, grown; points all around
+    scenario = Scenario.model_validate({
+        "name": "three-bodies",
+        "arena": {"bounds": [[-4, -4, 0], [4, 4, 3]]},
+        "guidance": {"panel_size": 0.3},
+        "buildings": [{"name": "gate", "shape": "gate", "width": 1.4, "height": 1.6, "thickness": 0.3, "depth": 0.4,
+                       "center": [0, 0, 0], "yaw_deg": 30},
+                      {"name": "box", "shape": "box", "size": [0.8, 0.5, 1.0], "center": [2.2, 1.0, 0]},
+                      {"name": "silo", "shape": "cylinder", "radius": 0.35, "height": 1.2, "center": [-2.0, 1.5, 0]}],
+        "drones": [{"name": "red", "start": [-3, -3, 1], "goals": [[3, -3, 1]]}],
+    })
+    guidance = Guidance.from_scenario(scenario)
+    bodies = [m.mesh for m in geometry.scene_meshes(scenario, standoff(scenario))]
+    whole = geometry.ClearanceField(bodies)
+    rng = np.random.default_rng(5)
+    surface = np.concatenate([b.sample(300, seed=i) for i, b in enumerate(bodies)])
+    points = np.concatenate([surface + rng.normal(scale=0.05, size=surface.shape),     # straddling the surfaces
+                             rng.uniform([-3.5, -3.5, 0.0], [3.5, 3.5, 2.5], size=(600, 3))])
+    reach = 0.05
+    rows, distance, outward = guidance._guard.nearest(points, reach)
+    expected, expected_out = whole.nearest(points)
+    within = np.nonzero(expected < reach)[0]
+    assert len(within) > 500 and np.isin(within, rows).all()       # nobody within reach is ruled out
+    np.testing.assert_allclose(distance, expected[rows], atol=1e-12)
+    np.testing.assert_allclose(outward[np.isin(rows, within)], expected_out[rows[np.isin(rows, within)]], atol=1e-9)
+    assert len(rows) < 0.7 * len(points)                           # and the hulls rule most of the far ones out
+
+
+def test_flow_panel_size_meshes_only_the_grown_bodies_coarser():
+    fine = _one_box_scenario(standoff_margin=0.1)
+    coarse = _one_box_scenario(standoff_margin=0.1, flow_panel_size=0.6)
+    real = geometry.scene_meshes(coarse)
+    assert len(real[0].mesh.faces) == len(geometry.scene_meshes(fine)[0].mesh.faces)   # the real box as before
+    grown = geometry.scene_meshes(coarse, standoff(coarse))[0].mesh
+    edges = np.linalg.norm(np.diff(grown.triangles[:, [0, 1, 2, 0]], axis=1), axis=2)
+    assert 0.4 < edges.max() <= 0.6 + 1e-9
+    g_fine, g_coarse = Guidance.from_scenario(fine), Guidance.from_scenario(coarse)
+    assert len(g_coarse.triangles) < len(g_fine.triangles) / 2.5   # (0.6 / 0.3)^2 = 4 on the faces, less at the edges
+    # the same grown box, fewer panels: the commands around it stay close
+    x = np.array([[-1.4, 0.1, 0.6], [0.0, -1.0, 1.0], [1.2, 0.5, 1.6]])
+    goals = np.array([[3.0, 0.0, 0.6], [0.0, 3.0, 1.0], [-3.0, 0.0, 1.0]])
+    a, b = g_fine.commands(x, goals, interact=False), g_coarse.commands(x, goals, interact=False)
+    cosine = np.einsum("nd,nd->n", a, b) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
+    assert np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))).max() < 3.0
+

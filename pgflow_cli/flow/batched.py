@@ -44,8 +44,11 @@ _MIN_DISTANCE_SQ = 1e-12
 
 #: Off-diagonal blocks are truncated where their singular values fall below
 #: this fraction of the largest singular value of A^-1 (cond(A) is of order
-#: 2 to 10, so the densities keep about this relative accuracy).
-COMPRESSION_TOLERANCE = 1e-6
+#: 2 to 10, so the densities keep about this relative accuracy: a direction
+#: error of order 1e-5 rad, far inside the coupled path's 0.01 degree).
+#: Measured on paper_s3_city (1154 panels): 36 % of A^-T kept, against 51 %
+#: at 1e-6, and the per-step product is bound by reading those numbers.
+COMPRESSION_TOLERANCE = 1e-5
 
 #: Most panels per block of the compressed inverse: bodies larger than this
 #: are bisected (their halves' coupling is of higher rank, but still low).
