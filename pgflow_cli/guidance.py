@@ -511,6 +511,38 @@ class _ScaleResponse:
                              lambda c, index: along[index] @ self.clusters[c].lateral_sigma)
 
 
+def _code_digest() -> str:
+    """A digest of the solver's source (this module and flow/): a cached response never outlives its code."""
+    from pathlib import Path
+
+    from pgflow_cli.cache import digest
+
+    here = Path(__file__).parent
+    return digest(*(path.read_bytes() for path in [here / "guidance.py", *sorted((here / "flow").glob("*.py"))]))
+
+
+def _cached_response(triangles: np.ndarray, config: GuidanceConfig, method: str, dtype: type):
+    """The buildings' response for ``method``, from the on-disk cache (pgflow_cli.cache) when built before.
+
+    The key is everything the build reads: the triangles, the whole guidance
+    config, the method and dtype, the solver's source and scipy's version (its
+    LAPACK factors the matrix).
+    """
+    import scipy
+
+    from pgflow_cli.cache import cached, digest
+
+    def build():
+        if method == "exact":
+            return _ExactResponse(triangles, config, dtype)
+        if method == "coupled":
+            return _CoupledResponse(triangles, config)
+        return _ScaleResponse(triangles, config)
+
+    key = digest(triangles, config.model_dump_json(), method, np.dtype(dtype).str, scipy.__version__, _code_digest())
+    return cached("guidance", key, build)
+
+
 def _method(config: GuidanceConfig, panels: int) -> str:
     """The solver guidance.solver asks for, ``auto`` resolved by the panel count."""
     if config.solver != "auto":
@@ -559,12 +591,7 @@ class Guidance:
         self.method = _method(config, len(panels)) if len(panels) else "exact"
         self._response = None
         if len(panels):
-            if self.method == "exact":
-                self._response = _ExactResponse(tri, config, dtype)
-            elif self.method == "coupled":
-                self._response = _CoupledResponse(tri, config)
-            else:
-                self._response = _ScaleResponse(tri, config)
+            self._response = _cached_response(tri, config, self.method, dtype)
         self.solver = None if self._response is None else self._response.solver
         self._cos_stall = np.cos(np.radians(config.stall_angle_deg))
         self._blas = None

@@ -378,3 +378,19 @@ def test_flow_panel_size_meshes_only_the_grown_bodies_coarser():
     cosine = np.einsum("nd,nd->n", a, b) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
     assert np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))).max() < 3.0
 
+
+def test_the_solver_is_cached_on_disk_per_scene_and_config(tmp_path, monkeypatch):
+    monkeypatch.setenv("PGFLOW_CACHE_DIR", str(tmp_path))
+    scenario = _one_box_scenario(solver="coupled")
+    x = np.array([[-1.4, 0.1, 0.6]])
+    goals = np.array([[3.0, 0.0, 0.6]])
+    first = Guidance.from_scenario(scenario).commands(x, goals)
+    entries = sorted((tmp_path / "guidance").glob("*.pickle"))
+    assert len(entries) == 1
+    again = Guidance.from_scenario(scenario)
+    np.testing.assert_array_equal(again.commands(x, goals), first)        # a hit answers bit for bit the same
+    assert sorted((tmp_path / "guidance").glob("*.pickle")) == entries
+    Guidance.from_scenario(_one_box_scenario(solver="coupled", ground=False))
+    assert len(list((tmp_path / "guidance").glob("*.pickle"))) == 2       # another config, another entry
+    monkeypatch.setenv("PGFLOW_CACHE_DIR", "off")
+    np.testing.assert_array_equal(Guidance.from_scenario(scenario).commands(x, goals), first)

@@ -1,0 +1,335 @@
+"""The on-disk cache: hits and misses, digest sensitivity, damaged entries, failed writes, the size bound."""
+
+import logging
+import os
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import pgflow_cli
+from pgflow_cli import cache
+from pgflow_cli.cache import cache_dir, cached, digest
+
+KIND = "solver"
+
+
+class Builder:
+    """A build function that counts its calls and returns a fresh dict of arrays each time."""
+
+    def __init__(self, payload_bytes: int = 0):
+        self.calls = 0
+        self.payload_bytes = payload_bytes
+
+    def __call__(self) -> dict:
+        self.calls += 1
+        rng = np.random.default_rng(self.calls)
+        return {"inverse": rng.normal(size=(7, 7)), "blocks": np.arange(12, dtype=np.int32).reshape(3, 4),
+                "mask": rng.random(5) > 0.5, "scale": np.float32(0.25), "calls": self.calls,
+                "padding": bytes(self.payload_bytes)}
+
+
+def same(a: dict, b: dict) -> bool:
+    return (a.keys() == b.keys()
+            and all(np.array_equal(a[k], b[k]) and np.asarray(a[k]).dtype == np.asarray(b[k]).dtype for k in a))
+
+
+@pytest.fixture
+def root(tmp_path, monkeypatch) -> Path:
+    folder = tmp_path / "cache"
+    monkeypatch.setenv("PGFLOW_CACHE_DIR", str(folder))
+    return folder
+
+
+def warnings_of(caplog) -> list[str]:
+    return [r.getMessage() for r in caplog.records if r.name == "pgflow_cli.cache" and r.levelno >= logging.WARNING]
+
+
+# ------------------------------------------------------------------ hits and misses
+
+def test_miss_then_hit_builds_once_and_returns_an_equal_object(root, caplog):
+    build = Builder()
+    key = digest("scene", np.eye(3))
+    with caplog.at_level(logging.DEBUG, logger="pgflow_cli.cache"):
+        first = cached(KIND, key, build)
+        second = cached(KIND, key, build)
+    assert build.calls == 1
+    assert first["calls"] == second["calls"] == 1
+    assert same(first, second)
+    assert second is not first
+    assert (root / KIND / f"{key}.pickle").is_file()
+    assert warnings_of(caplog) == []  # a plain miss is not worth a warning
+
+
+def test_other_keys_and_kinds_are_separate_entries(root):
+    build = Builder()
+    a = cached(KIND, digest(1), build)
+    b = cached(KIND, digest(2), build)
+    c = cached("other", digest(1), build)
+    assert build.calls == 3
+    assert [a["calls"], b["calls"], c["calls"]] == [1, 2, 3]
+    assert cached(KIND, digest(2), build)["calls"] == 2
+    assert sorted(p.name for p in root.iterdir()) == ["other", KIND]
+
+
+def test_a_hit_refreshes_the_entry_time(root):
+    key = digest("touch")
+    cached(KIND, key, Builder())
+    path = root / KIND / f"{key}.pickle"
+    os.utime(path, (1000.0, 1000.0))
+    cached(KIND, key, Builder())
+    assert path.stat().st_mtime > 1e9
+
+
+def test_entries_are_written_with_the_highest_pickle_protocol(root):
+    key = digest("protocol")
+    cached(KIND, key, Builder())
+    data = (root / KIND / f"{key}.pickle").read_bytes()
+    body = data[len(cache._HEADER):]
+    # a pickle of protocol >= 2 starts with PROTO (0x80) and the protocol number
+    assert data.startswith(cache._HEADER)
+    assert body[0] == 0x80 and body[1] == pickle.HIGHEST_PROTOCOL
+
+
+def test_bad_kind_or_key_is_refused(root):
+    for kind, key in (("../up", "k"), ("a/b", "k"), ("", "k"), (KIND, ".hidden"), (KIND, "a/../b"), (KIND, "")):
+        with pytest.raises(ValueError):
+            cached(kind, key, Builder())
+    assert not root.exists()
+
+
+# ------------------------------------------------------------------ folder and switch
+
+def test_cache_dir_follows_the_environment(tmp_path, monkeypatch):
+    monkeypatch.setenv("PGFLOW_CACHE_DIR", str(tmp_path / "mine"))
+    assert cache_dir() == tmp_path / "mine"
+    monkeypatch.delenv("PGFLOW_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache_dir() == tmp_path / "xdg" / "pgflow"
+    monkeypatch.setenv("XDG_CACHE_HOME", "relative/ignored")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert cache_dir() == tmp_path / "home" / ".cache" / "pgflow"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    assert cache_dir() == tmp_path / "home" / ".cache" / "pgflow"
+
+
+@pytest.mark.parametrize("value", ["", "off", "OFF", " off "])
+def test_disabled_builds_every_time_and_writes_nothing(tmp_path, monkeypatch, value):
+    monkeypatch.setenv("PGFLOW_CACHE_DIR", value)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.chdir(tmp_path)
+    assert cache_dir() is None
+    build = Builder()
+    results = [cached(KIND, digest("same"), build) for _ in range(3)]
+    assert build.calls == 3
+    assert [r["calls"] for r in results] == [1, 2, 3]
+    assert list(tmp_path.iterdir()) == []
+
+
+# ------------------------------------------------------------------ digest
+
+def test_digest_is_deterministic_hex():
+    parts = ("city", np.linspace(0.0, 1.0, 9).reshape(3, 3), 0.3, 7, True, None, b"\x00\x01", [1, (2.0, "x")])
+    assert digest(*parts) == digest(*parts)
+    assert len(digest(*parts)) == 64 and int(digest(*parts), 16) >= 0
+
+
+def test_digest_counts_dtype_shape_and_every_byte():
+    values = np.arange(6, dtype=np.float64)
+    base = digest(values)
+    assert digest(values.astype(np.float32)) != base
+    # the same bytes read as another dtype or laid out in another shape
+    assert digest(values.view(np.int64)) != base
+    assert values.reshape(2, 3).tobytes() == values.tobytes()
+    shapes = {digest(values.reshape(s)) for s in [(6,), (2, 3), (3, 2), (1, 6), (6, 1)]}
+    assert len(shapes) == 5
+    changed = values.copy()
+    changed.view(np.uint8)[17] ^= 1
+    assert digest(changed) != base
+    assert digest(values.copy()) == base
+    # values count, not memory layout: a strided view digests as its contiguous copy
+    grid = np.arange(24.0).reshape(4, 6)
+    assert digest(grid[:, ::2]) == digest(np.ascontiguousarray(grid[:, ::2]))
+    assert digest(grid.T) == digest(grid.T.copy()) != digest(grid)
+    assert digest(np.zeros((0, 3))) != digest(np.zeros((3, 0)))
+
+
+def test_digest_counts_order_and_boundaries_of_parts():
+    assert digest("a", "b") != digest("b", "a")
+    assert digest("ab", "c") != digest("a", "bc")
+    # would collide if a part's end were told only by the next part's type tag ("s")
+    assert digest("as", "b") != digest("a", "sb")
+    assert digest(b"y", b"") != digest(b"", b"y")
+    assert digest(("a", "b")) != digest("a", "b")
+    assert digest((1, 2), 3) != digest(1, (2, 3))
+    assert digest([1, 2]) == digest((1, 2))
+    assert digest(np.arange(3), np.arange(3, 6)) != digest(np.arange(3, 6), np.arange(3))
+    assert digest(np.arange(2), np.arange(4)) != digest(np.arange(4), np.arange(2))
+
+
+def test_digest_tells_types_and_exact_float_values_apart():
+    distinct = [1, True, 1.0, "1", b"1", None, 0, False, 0.0, -0.0, "", b"", (), 0.1, 0.1 + 2**-56 * 3]
+    assert len({digest(p) for p in distinct}) == len(distinct)
+    # numpy scalars digest as the Python scalar of the same value
+    assert digest(np.int64(3), np.float64(0.5), np.bool_(True)) == digest(3, 0.5, True)
+    assert digest(np.float32(0.1)) == digest(float(np.float32(0.1))) != digest(0.1)
+
+
+def test_digest_mixes_in_the_versions(monkeypatch):
+    before = digest("scene")
+    monkeypatch.setattr(pgflow_cli, "__version__", "99.0.0")
+    after_pgflow = digest("scene")
+    monkeypatch.setattr(np, "__version__", "99.0.0")
+    after_numpy = digest("scene")
+    monkeypatch.setattr(cache, "FORMAT_VERSION", cache.FORMAT_VERSION + 1)
+    after_format = digest("scene")
+    assert len({before, after_pgflow, after_numpy, after_format}) == 4
+
+
+def test_digest_refuses_what_it_cannot_hash_faithfully():
+    for part in ({"a": 1}, {1, 2}, object(), np.array([object()]), np.zeros(2, dtype=[("x", "f8")])):
+        with pytest.raises(TypeError):
+            digest(part)
+
+
+# ------------------------------------------------------------------ damaged entries
+
+def _truncated(data: bytes) -> bytes:
+    return data[:len(data) // 2]
+
+
+def _flipped(data: bytes) -> bytes:
+    # the pickle's last opcode is STOP (b"."): replace it so the stream never ends properly
+    return data[:-1] + b"\xff"
+
+
+@pytest.mark.parametrize("damage", [
+    _truncated, _flipped, lambda data: b"", lambda data: b"not a cache entry at all",
+    lambda data: data[:len(cache._HEADER)],
+    # a well-formed pickle without the entry header (another format, or not ours)
+    lambda data: pickle.dumps({"calls": -1}),
+    # the header of another format version
+    lambda data: data.replace(cache._HEADER, cache._HEADER[:-4] + (cache.FORMAT_VERSION + 1).to_bytes(4, "little"), 1),
+], ids=["truncated", "bad-opcode", "empty", "garbage", "header-only", "foreign-pickle", "other-format"])
+def test_a_damaged_entry_is_rebuilt_and_overwritten(root, caplog, damage):
+    build = Builder()
+    key = digest("damaged")
+    cached(KIND, key, build)
+    path = root / KIND / f"{key}.pickle"
+    path.write_bytes(damage(path.read_bytes()))
+    with caplog.at_level(logging.WARNING, logger="pgflow_cli.cache"):
+        rebuilt = cached(KIND, key, build)
+    assert build.calls == 2 and rebuilt["calls"] == 2
+    assert len(warnings_of(caplog)) == 1 and str(path) in warnings_of(caplog)[0]
+    caplog.clear()
+    again = cached(KIND, key, build)
+    assert build.calls == 2 and same(again, rebuilt)
+    assert warnings_of(caplog) == []
+
+
+# ------------------------------------------------------------------ failed writes
+
+@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="root ignores directory permissions")
+def test_a_read_only_folder_still_returns_the_object(root, caplog):
+    (root / KIND).mkdir(parents=True)
+    (root / KIND).chmod(0o500)
+    try:
+        build = Builder()
+        with caplog.at_level(logging.WARNING, logger="pgflow_cli.cache"):
+            first = cached(KIND, digest("ro"), build)
+            second = cached(KIND, digest("ro"), build)
+        assert [first["calls"], second["calls"]] == [1, 2]
+        assert list((root / KIND).iterdir()) == []
+        assert len(warnings_of(caplog)) == 2
+    finally:
+        (root / KIND).chmod(0o700)
+
+
+def test_a_cache_path_that_is_a_file_still_returns_the_object(tmp_path, monkeypatch, caplog):
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_bytes(b"x")
+    monkeypatch.setenv("PGFLOW_CACHE_DIR", str(blocker))
+    build = Builder()
+    with caplog.at_level(logging.WARNING, logger="pgflow_cli.cache"):
+        obj = cached(KIND, digest("blocked"), build)
+    assert obj["calls"] == 1 and obj["inverse"].shape == (7, 7)
+    assert any("cannot write" in m for m in warnings_of(caplog))
+    assert blocker.read_bytes() == b"x"
+
+
+def test_an_unpicklable_result_is_returned_and_leaves_no_file(root, caplog):
+    def build():
+        return {"weights": np.ones(3), "callback": lambda: None}
+
+    with caplog.at_level(logging.WARNING, logger="pgflow_cli.cache"):
+        obj = cached(KIND, digest("lambda"), build)
+    assert np.array_equal(obj["weights"], np.ones(3))
+    assert any("cannot write" in m for m in warnings_of(caplog))
+    assert list((root / KIND).iterdir()) == []
+
+
+# ------------------------------------------------------------------ temporary files and the size bound
+
+def test_writes_leave_no_temporary_files(root):
+    for k in range(4):
+        cached(KIND, digest(k), Builder())
+    cached(KIND, digest(0), Builder())
+    names = sorted(p.name for p in (root / KIND).iterdir())
+    assert names == sorted(f"{digest(k)}.pickle" for k in range(4))
+
+
+def test_stale_temporary_files_are_removed_and_fresh_ones_kept(root):
+    folder = root / KIND
+    folder.mkdir(parents=True)
+    stale, fresh = folder / ".abc.killed.tmp", folder / ".abc.writing.tmp"
+    stale.write_bytes(b"half")
+    fresh.write_bytes(b"half")
+    old = os.stat(fresh).st_mtime - cache.STALE_TEMP_S - 60.0
+    os.utime(stale, (old, old))
+    cached(KIND, digest("tidy"), Builder())
+    assert not stale.exists() and fresh.exists()
+
+
+def test_the_size_bound_evicts_the_least_recently_used_entries(root, monkeypatch):
+    build = Builder(payload_bytes=4000)
+    keys = {name: digest(name) for name in "abcde"}
+    paths = {name: root / KIND / f"{key}.pickle" for name, key in keys.items()}
+    for name in "abc":
+        cached(KIND, keys[name], build)
+    entry = paths["a"].stat().st_size
+    assert entry > 4000 and all(abs(paths[n].stat().st_size - entry) < 100 for n in "abc")
+    monkeypatch.setattr(cache, "MAX_KIND_BYTES", int(3.5 * entry))
+    for age, name in enumerate("abc"):
+        os.utime(paths[name], (1000.0 + age, 1000.0 + age))
+    cached(KIND, keys["a"], build)  # a hit: "a" is now the most recently used
+    assert build.calls == 3
+    cached(KIND, keys["d"], build)  # four entries: over the bound, "b" is the oldest
+    assert [n for n in "abcd" if paths[n].exists()] == ["a", "c", "d"]
+    assert sum(p.stat().st_size for p in (root / KIND).iterdir()) <= cache.MAX_KIND_BYTES
+    # an evicted entry is simply rebuilt
+    assert cached(KIND, keys["b"], build)["calls"] == 5
+    assert [n for n in "abcd" if paths[n].exists()] == ["a", "b", "d"]
+    # an entry larger than the whole bound is kept alone rather than thrown away at once
+    monkeypatch.setattr(cache, "MAX_KIND_BYTES", entry // 2)
+    cached(KIND, keys["e"], build)
+    assert [p.name for p in (root / KIND).iterdir()] == [paths["e"].name]
+    assert cached(KIND, keys["e"], build)["calls"] == 6
+
+
+def test_the_size_bound_is_per_kind(root, monkeypatch):
+    build = Builder(payload_bytes=4000)
+    cached("other", digest("kept"), build)
+    entry = next((root / "other").iterdir()).stat().st_size
+    monkeypatch.setattr(cache, "MAX_KIND_BYTES", int(1.5 * entry))
+    for k in range(3):
+        cached(KIND, digest(k), build)
+    assert len(list((root / KIND).iterdir())) == 1
+    assert len(list((root / "other").iterdir())) == 1
+
+
+def test_the_suite_caches_in_a_private_temporary_folder(tmp_path_factory):
+    # set by the session fixture in conftest.py: no test writes to the user's home cache
+    assert cache_dir() is not None
+    assert tmp_path_factory.getbasetemp() in cache_dir().parents
