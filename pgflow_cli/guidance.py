@@ -107,8 +107,10 @@ class _SurfaceGuard:
 
     bodies : closed meshes (rebuilt from the triangles (n, 3, 3), split into
     connected parts, if None). A point is farther from a body than from its
-    convex hull, and at least as far from the hull as above any hull face's
-    plane, so one product over all hulls' planes rules out most bodies.
+    convex hull, at least as far from the hull as above any hull face's
+    plane, and at least as far from its bounding box as from the hull: the
+    boxes screen first (cheap for thousands of drones among hundreds of
+    bodies), the hulls' planes then the points the boxes let through.
     """
 
     def __init__(self, triangles: np.ndarray, bodies):
@@ -121,6 +123,7 @@ class _SurfaceGuard:
                                     process=True)
             bodies = whole.split(only_watertight=False)
         self._fields = [ClearanceField([body]) for body in bodies]
+        self._boxes = np.array([body.bounds for body in bodies], dtype=float).reshape(-1, 2, 3)
         hulls = [body.convex_hull for body in bodies]
         # planes n . x = n . p of every hull face, as columns (n, -n . p) of one matrix, grouped by body
         self._planes = np.concatenate([np.column_stack([h.face_normals, -np.einsum("fd,fd->f", h.face_normals,
@@ -131,11 +134,12 @@ class _SurfaceGuard:
     def nearest(self, x: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rows, distance, outward): the points of x (N, 3) within ``reach`` of a body's hull, their signed
         distance (k,) to the nearest such body (negative inside) and its outward direction (k, 3)."""
-        height = x @ self._planes[:3] + self._planes[3]                               # (N, hull faces)
-        close = np.maximum.reduceat(height, self._first_plane, axis=1) < reach        # (N, b)
-        rows = np.nonzero(close.any(axis=1))[0]
+        rows = np.nonzero((_box_distance(x, self._boxes) < reach).any(axis=1))[0]
+        height = x[rows] @ self._planes[:3] + self._planes[3]                        # (rows, hull faces)
+        close = np.maximum.reduceat(height, self._first_plane, axis=1) < reach        # (rows, b)
+        keep = close.any(axis=1)
+        rows, close = rows[keep], close[keep]
         distance, outward = np.full(len(rows), np.inf), np.zeros((len(rows), 3))
-        close = close[rows]
         for b in np.nonzero(close.any(axis=0))[0]:
             at = np.nonzero(close[:, b])[0]
             d, u = self._fields[b].nearest(x[rows[at]])
