@@ -50,6 +50,9 @@ def _scene_tables(scene) -> list:
     from rich.box import SIMPLE_HEAD
     from rich.table import Table
 
+    import numpy as np
+
+    from pgflow_cli.flow import ground_faces
     from pgflow_cli.guidance import standoff
     from pgflow_cli.scenario import WaypointTarget
 
@@ -68,7 +71,9 @@ def _scene_tables(scene) -> list:
         buildings.add_row(mesh.names[0], " + ".join(mesh.shapes), str(len(mesh.mesh.faces)),
                           "yes" if mesh.mesh.is_watertight else "[red]no[/]", f"{mesh.mesh.volume:.3f}",
                           f"{mesh.min_thickness:.3g}", panel, ", ".join(mesh.names[1:]) or "-")
-    guidance_panels = sum(len(mesh.mesh.faces) for mesh in scene.guidance_meshes)
+    # the panels guidance solves: the grown bodies' faces, less their bases on the ground when it is a wall
+    guidance_panels = sum(int(np.count_nonzero(~ground_faces(mesh.mesh.triangles))) if scenario.guidance.ground
+                          else len(mesh.mesh.faces) for mesh in scene.guidance_meshes)
     flow_panel = scenario.guidance.flow_panel_size or scenario.guidance.panel_size
     buildings.caption = (f"{sum(len(mesh.mesh.faces) for mesh in scene.meshes)} panels in all; guidance solves "
                          f"{guidance_panels} panels of the bodies grown by {standoff(scenario):g} m "

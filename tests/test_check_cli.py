@@ -357,3 +357,17 @@ def test_schema_validates_the_shipped_scenarios_and_rejects_bad_ones():
     bad["buildings"][0]["sizee"] = bad["buildings"][0].pop("size")
     paths = sorted("/".join(map(str, error.absolute_path)) for error in validator.iter_errors(bad))
     assert paths == ["buildings/0", "guidance/rate_hz"]
+
+
+def test_check_counts_the_panels_guidance_solves_at_the_flow_panel_size(tmp_path):
+    from pgflow_cli.guidance import Guidance
+    from pgflow_cli.scenario import load_scenario
+
+    data = copy.deepcopy(BASE)
+    data["guidance"]["flow_panel_size"] = 0.8
+    path, _ = _write(tmp_path, data)
+    result = _check(path)
+    assert result.exit_code == 0, result.output
+    solved = len(Guidance.from_scenario(load_scenario(path)).triangles)   # base faces on the ground excluded
+    caption = " ".join(result.stdout.split())                            # however rich wrapped it
+    assert f"guidance solves {solved} panels of the bodies grown by 0.25 m (panel size 0.8 m)" in caption
