@@ -57,8 +57,11 @@ def test_json_lists_ids_names_and_enu_positions():
     bx, by, bz = f32(BLUE_MOTIVE)
     assert blue["position"] == [bx, -bz, by]
     assert ghost["position"] is None and ghost["quaternion"] is None and ghost["frames"] == 0
-    # 1 s of a 120 Hz stream, less the start-up (CONNECT, SERVERINFO)
-    assert 60 <= red["frames"] <= 125 and 90 <= red["rate_hz"] <= 150
+    # 1 s of a 120 Hz stream, less the start-up (CONNECT, SERVERINFO): every frame sent is counted once (on
+    # loopback none is lost), and the rate is in frames per second; a loaded host makes the server skip frames,
+    # so the bounds do not assume the full 120 Hz (tests/test_natnet_net.py checks the rate against what was sent)
+    assert 0.9 * server.frames_sent - 2 <= red["frames"] <= server.frames_sent and red["frames"] >= 30
+    assert 30 <= red["rate_hz"] <= 150
     assert set(red) == {"id", "name", "frames", "rate_hz", "tracked", "position", "quaternion"}
 
 

@@ -109,9 +109,11 @@ def _stream_and_check(version, multicast, group, up_axis="y"):
             assert info is not None and info.version == version and info.multicast == multicast
             assert client.natnet_version == version
             assert client.wait_for_frames(1, 1.0)
-            started = time.monotonic()
+            started, sent_before = time.monotonic(), server.frames_sent
             assert client.wait_for_frames(int(RATE_HZ * STREAM_S), 2 * STREAM_S)
             elapsed = time.monotonic() - started
+            # what the server achieved: on a loaded host it skips frames rather than burst (as cameras do)
+            sent_hz = (server.frames_sent - sent_before) / elapsed
             assert _wait_until(lambda: client.model is not None, 1.0)
             poses = client.latest()
             stats = client.stats()
@@ -125,7 +127,8 @@ def _stream_and_check(version, multicast, group, up_axis="y"):
         # Unicast frames start after CONNECT, so SERVERINFO always comes first; a multicast
         # stream may deliver a frame before it, which is dropped and counted.
         assert stats.frames_without_version == 0
-    assert abs(stats.frame_rate_hz - RATE_HZ) < 0.2 * RATE_HZ, (stats.frame_rate_hz, elapsed)
+    assert sent_hz > 0.5 * RATE_HZ, sent_hz                 # the stream ran (a host far too busy fails here)
+    assert abs(stats.frame_rate_hz - sent_hz) < 0.2 * sent_hz, (stats.frame_rate_hz, sent_hz, elapsed)
     red, blue = poses[1], poses[2]
     position, quaternion = _expected_enu(POSITION_1, QUATERNION_1, up_axis)
     assert red.name == "red" and red.tracking_valid
@@ -134,7 +137,7 @@ def _stream_and_check(version, multicast, group, up_axis="y"):
         assert red.position_enu.tolist() == [0.75, -2.0, 1.0]
         assert math.isclose(red.yaw_rad, YAW_1, abs_tol=1e-6)
     assert red.yaw_rad == float(yaw_from_quaternion(quaternion))
-    assert red.frames >= RATE_HZ * STREAM_S and abs(red.rate_hz - RATE_HZ) < 0.2 * RATE_HZ
+    assert red.frames >= RATE_HZ * STREAM_S and abs(red.rate_hz - sent_hz) < 0.2 * sent_hz
     assert red.frame == stats.last_frame_number
     assert blue.name == "blue" and not blue.tracking_valid and blue.frames == 0
     assert np.isnan(blue.position_enu).all() and math.isnan(blue.received_monotonic)
