@@ -96,6 +96,11 @@ _ROUND_OFF_ULPS = 8
 #: float64 temporaries of 256 kB at N = 1000, which stay in a core's cache.
 _VEHICLE_CHUNK_ELEMENTS = 1 << 15
 
+#: Up to this many vehicles the pairwise differences are formed directly,
+#: (N, N, 3) float64 arrays of at most 96 kB: a third of the numpy calls of
+#: the chunked product form, which a step of a few drones is made of.
+_DIRECT_VEHICLES = 64
+
 
 def standoff(scenario: "Scenario") -> float:
     """Metres by which buildings are grown for guidance: the largest drone radius plus ``standoff_margin``."""
@@ -215,6 +220,9 @@ class _Onsets:
         thousands of vehicles).
         """
         n = len(self.x)
+        if n <= _DIRECT_VEHICLES and dtype is np.float64:
+            self._interact_direct(config, radii)
+            return
         xc = self.x - np.append(self.x[:, :2].mean(axis=0), 0.0)
         sq = np.einsum("kd,kd->k", xc, xc)
         rows_lifted = np.column_stack([xc, sq, np.ones(n)]).astype(dtype)
@@ -250,6 +258,25 @@ class _Onsets:
         self.vehicle_flow = flow / _FOUR_PI
         if dtype is SINGLE:
             self._vehicles32 = self.vehicles
+
+    def _interact_direct(self, config: GuidanceConfig, radii: np.ndarray) -> None:
+        """:meth:`_interact` for a few vehicles, from the pairwise differences themselves (no round-off floor)."""
+        x = self.x
+        delta = x[:, None, :] - x[None, :, :]                          # (n, n, 3): x_k - x_j
+        separation_sq = np.einsum("kjd,kjd->kj", delta, delta)
+        contact = radii[:, None] + radii[None, :]
+        cube = np.maximum(separation_sq, contact * contact)
+        cube *= np.sqrt(cube)
+        strength = config.vehicle_strength / cube                       # / max(d, contact)^3
+        np.fill_diagonal(strength, 0.0)                                 # not its own
+        self.vehicles = strength
+        flow = np.zeros_like(x)
+        for d in [delta] + ([x[:, None, :] - ground_images(x)[None, :, :]] if config.ground else []):
+            dist_sq = np.einsum("kjd,kjd->kj", d, d)
+            apart = dist_sq > _COINCIDENT_SQ
+            dist_sq = np.where(apart, dist_sq, 1.0)
+            flow += np.einsum("kj,kjd->kd", np.where(apart, strength, 0.0) / (dist_sq * np.sqrt(dist_sq)), d)
+        self.vehicle_flow = flow / _FOUR_PI
 
     def take(self, index: np.ndarray, sources: np.ndarray) -> "_Onsets":
         """The onsets of the vehicles ``index`` with only the vehicles ``sources`` as sources (float32 strengths)."""

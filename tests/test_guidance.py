@@ -394,3 +394,24 @@ def test_the_solver_is_cached_on_disk_per_scene_and_config(tmp_path, monkeypatch
     assert len(list((tmp_path / "guidance").glob("*.pickle"))) == 2       # another config, another entry
     monkeypatch.setenv("PGFLOW_CACHE_DIR", "off")
     np.testing.assert_array_equal(Guidance.from_scenario(scenario).commands(x, goals), first)
+
+
+@pytest.mark.parametrize("ground", [True, False])
+def test_few_vehicles_onsets_equal_the_chunked_product_form(ground, monkeypatch):
+    from pgflow_cli import guidance as guidance_module
+
+    rng = np.random.default_rng(11)
+    x = rng.uniform([-4, -4, 0.2], [4, 4, 2.5], size=(20, 3))
+    x[3] = x[2] + [0.1, 0.0, 0.0]                 # closer than contact: the strength is capped
+    x[5] = x[4]                                   # coincident: nothing from each other
+    goals = rng.uniform([-4, -4, 0.5], [4, 4, 2.0], size=(20, 3))
+    radii = rng.uniform(0.1, 0.2, size=20)
+    config = GuidanceConfig(ground=ground, vehicle_strength=1.3)
+    direct = guidance_module._Onsets(x, goals, config, radii)
+    monkeypatch.setattr(guidance_module, "_DIRECT_VEHICLES", 0)
+    chunked = guidance_module._Onsets(x, goals, config, radii)
+    np.testing.assert_allclose(direct.vehicles, chunked.vehicles, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(direct.vehicle_flow, chunked.vehicle_flow, rtol=1e-9,
+                               atol=1e-12 * np.abs(chunked.vehicle_flow).max())
+    assert direct.vehicles[2, 3] == pytest.approx(1.3 / (radii[2] + radii[3]) ** 3)
+    assert np.all(np.diag(direct.vehicles) == 0.0)
