@@ -1139,6 +1139,53 @@ def scene_meshes(scenario: "Scenario", standoff_m: float = 0.0) -> tuple[Buildin
 
 # ------------------------------------------------------------------- clearance
 
+#: Hull face normals are merged when equal to this many decimals (the triangles of one flat face).
+_PLANE_DECIMALS = 9
+
+
+def _bounding_planes(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals (p, 3) and offsets (p,) m of half-spaces n . x <= d that hold the whole ``mesh``.
+
+    The planes are the faces of its convex hull and of its axis-aligned box;
+    each offset is the mesh's own largest vertex height, so every vertex (and
+    so the closed mesh) is inside every half-space whatever the hull's rounding.
+    """
+    vertices = np.asarray(mesh.vertices, dtype=float)
+    normals = [np.eye(3), -np.eye(3)]
+    try:
+        normals.append(np.asarray(mesh.convex_hull.face_normals, dtype=float))
+    except RuntimeError as exc:  # qhull refuses flat point sets (QhullError): the box planes still bound them
+        log.debug("no convex hull for a clearance bound (%s); using the bounding box", exc)
+    normals = np.unique(np.round(np.concatenate(normals), _PLANE_DECIMALS), axis=0)
+    length = np.linalg.norm(normals, axis=1)
+    keep = length > 0.5  # a degenerate hull face has a zero normal
+    normals = normals[keep] / length[keep, None]
+    return normals, (vertices @ normals.T).max(axis=0)
+
+
+class HullBounds:
+    """Lower bounds of the signed distance to each of several closed meshes, in one matrix product.
+
+    Each mesh lies inside the convex polytope of its convex hull's and
+    bounding box's face planes, so the largest signed plane distance (the
+    polytope's own signed distance inside it, a lower bound of it outside)
+    never exceeds the distance to the mesh. It is tight off the hull's faces,
+    loose at its edges and corners and inside openings.
+    """
+
+    def __init__(self, meshes: Sequence[trimesh.Trimesh]):
+        planes = [_bounding_planes(m) for m in meshes] or [(np.zeros((0, 3)), np.zeros(0))]
+        self._normals = np.concatenate([n for n, _ in planes]).T.copy()         # (3, P) unit outward normals
+        self._offsets = np.concatenate([d for _, d in planes])                  # (P,) m
+        self._starts = np.cumsum([0] + [len(d) for _, d in planes[:-1]])        # (B,) first plane of each mesh
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        """points (m, 3) -> (m, B) a lower bound of the signed distance to each mesh, m (B >= 1 meshes)."""
+        height = points @ self._normals
+        height -= self._offsets
+        return np.maximum.reduceat(height, self._starts, axis=1)
+
+
 class ClearanceField:
     """Exact signed distance from points to a set of closed triangle meshes.
 

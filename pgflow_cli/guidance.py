@@ -47,6 +47,7 @@ picks how it is computed (the physics is the same):
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 from typing import TYPE_CHECKING
 
@@ -111,17 +112,17 @@ class _SurfaceGuard:
     """The signed distance to the nearest guidance body, each body's field asked only near its convex hull.
 
     bodies : closed meshes (rebuilt from the triangles (n, 3, 3), split into
-    connected parts, if None). A point is farther from a body than from its
-    convex hull, at least as far from the hull as above any hull face's
-    plane, and at least as far from its bounding box as from the hull: the
-    boxes screen first (cheap for thousands of drones among hundreds of
-    bodies), the hulls' planes then the points the boxes let through.
+    connected parts, if None). A point is at least as far from a body as
+    from its bounding box, and as the body's
+    :class:`pgflow_cli.geometry.HullBounds` says: the boxes screen first
+    (cheap for thousands of drones among hundreds of bodies), the hull bounds
+    then the points the boxes let through.
     """
 
     def __init__(self, triangles: np.ndarray, bodies):
         import trimesh
 
-        from pgflow_cli.geometry import ClearanceField
+        from pgflow_cli.geometry import ClearanceField, HullBounds
 
         if bodies is None:
             whole = trimesh.Trimesh(triangles.reshape(-1, 3), np.arange(3 * len(triangles)).reshape(-1, 3),
@@ -129,19 +130,13 @@ class _SurfaceGuard:
             bodies = whole.split(only_watertight=False)
         self._fields = [ClearanceField([body]) for body in bodies]
         self._boxes = np.array([body.bounds for body in bodies], dtype=float).reshape(-1, 2, 3)
-        hulls = [body.convex_hull for body in bodies]
-        # planes n . x = n . p of every hull face, as columns (n, -n . p) of one matrix, grouped by body
-        self._planes = np.concatenate([np.column_stack([h.face_normals, -np.einsum("fd,fd->f", h.face_normals,
-                                                                                      h.triangles[:, 0])])
-                                       for h in hulls]).T
-        self._first_plane = np.cumsum([0] + [len(h.faces) for h in hulls[:-1]])
+        self._hulls = HullBounds(bodies)
 
     def nearest(self, x: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rows, distance, outward): the points of x (N, 3) within ``reach`` of a body's hull, their signed
         distance (k,) to the nearest such body (negative inside) and its outward direction (k, 3)."""
         rows = np.nonzero((_box_distance(x, self._boxes) < reach).any(axis=1))[0]
-        height = x[rows] @ self._planes[:3] + self._planes[3]                        # (rows, hull faces)
-        close = np.maximum.reduceat(height, self._first_plane, axis=1) < reach        # (rows, b)
+        close = self._hulls(x[rows]) < reach                                         # (rows, b)
         keep = close.any(axis=1)
         rows, close = rows[keep], close[keep]
         distance, outward = np.full(len(rows), np.inf), np.zeros((len(rows), 3))
@@ -542,6 +537,7 @@ class _ScaleResponse:
                              lambda c, index: along[index] @ self.clusters[c].lateral_sigma)
 
 
+@functools.lru_cache(maxsize=1)
 def _code_digest() -> str:
     """A digest of the solver's source (this module and flow/): a cached response never outlives its code."""
     from pathlib import Path

@@ -45,8 +45,6 @@ _LANDING, _LANDED = int(State.LANDING), int(State.LANDED)
 # a vector (3,) whose largest |component| is at most this times a limit has a norm, as computed, within the limit
 # (sqrt(3) from the largest component to the norm; 1e-12 covers the rounding of the norm and of the limit)
 _NORM_WITHIN = (1.0 - 1e-12) / math.sqrt(3.0)
-# hull face normals are merged when equal to this many decimals (the triangles of one flat face)
-_PLANE_DECIMALS = 9
 
 
 @dataclass(frozen=True)
@@ -373,26 +371,6 @@ def building_clearance(meshes: Sequence, reach_m: float | None = None) -> Cleara
     return ClearanceField([m.mesh for m in meshes])
 
 
-def _bounding_planes(mesh) -> tuple[np.ndarray, np.ndarray]:
-    """Unit normals (p, 3) and offsets (p,) m of half-spaces n . x <= d that hold the whole ``mesh``.
-
-    The planes are the faces of its convex hull and of its axis-aligned box;
-    each offset is the mesh's own largest vertex height, so every vertex (and
-    so the closed mesh) is inside every half-space whatever the hull's rounding.
-    """
-    vertices = np.asarray(mesh.vertices, dtype=float)
-    normals = [np.eye(3), -np.eye(3)]
-    try:
-        normals.append(np.asarray(mesh.convex_hull.face_normals, dtype=float))
-    except RuntimeError as exc:  # qhull refuses flat point sets (QhullError): the box planes still bound them
-        log.debug("no convex hull for a clearance bound (%s); using the bounding box", exc)
-    normals = np.unique(np.round(np.concatenate(normals), _PLANE_DECIMALS), axis=0)
-    length = np.linalg.norm(normals, axis=1)
-    keep = length > 0.5  # a degenerate hull face has a zero normal
-    normals = normals[keep] / length[keep, None]
-    return normals, (vertices @ normals.T).max(axis=0)
-
-
 class NearClearance:
     """Building clearance that is exact near the buildings and a cheap lower bound elsewhere.
 
@@ -406,34 +384,25 @@ class NearClearance:
     """
 
     def __init__(self, meshes: Sequence, reach_m: float):
-        from pgflow_cli.geometry import ClearanceField
+        from pgflow_cli.geometry import ClearanceField, HullBounds
 
         self.reach_m = float(reach_m)
         self._low = np.array([m.bounds[0] for m in meshes], dtype=float)    # (B, 3)
         self._high = np.array([m.bounds[1] for m in meshes], dtype=float)
         self._fields = [ClearanceField([m]) for m in meshes]
-        planes = [_bounding_planes(m) for m in meshes] or [(np.zeros((0, 3)), np.zeros(0))]
-        self._plane_normals = np.concatenate([n for n, _ in planes]).T.copy()   # (3, P) unit outward normals
-        self._plane_offsets = np.concatenate([d for _, d in planes])             # (P,) m
-        self._plane_starts = np.cumsum([0] + [len(d) for _, d in planes[:-1]])   # (B,) first plane of each building
+        self._hull_bounds = HullBounds(meshes)
 
     def lower_bound(self, points: np.ndarray) -> np.ndarray:
         """points (m, 3) -> (m,) a cheap lower bound of the clearance (m) at any distance (+inf without buildings).
 
-        Each building lies inside the convex polytope of its convex hull's and
-        bounding box's face planes, so the largest signed plane distance
-        (the polytope's own signed distance inside it, a lower bound of it
-        outside) never exceeds the distance to the building: one matrix
-        product for all buildings.  Rounding may lift it by ~1e-15 m per metre
-        of coordinates, which a caller's slack must absorb; it is tight off
-        the hull's faces, loose at its edges and corners and inside openings.
+        The nearest building's :class:`pgflow_cli.geometry.HullBounds`: one
+        matrix product for all buildings. Rounding may lift it by ~1e-15 m per
+        metre of coordinates, which a caller's slack must absorb.
         """
         points = np.atleast_2d(np.asarray(points, dtype=float))
         if not len(self._fields):
             return np.full(len(points), np.inf)
-        height = points @ self._plane_normals
-        height -= self._plane_offsets
-        return np.maximum.reduceat(height, self._plane_starts, axis=1).min(axis=1)
+        return self._hull_bounds(points).min(axis=1)
 
     def _box_distance(self, points: np.ndarray) -> np.ndarray:
         """(m, B) signed distance of points (m, 3) to each building's bounding box (negative inside).
