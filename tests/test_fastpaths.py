@@ -98,6 +98,28 @@ def test_panel_field_matches_the_exact_kernel(three_buildings):
     np.testing.assert_allclose(apart + pairs.correction(len(points)), got, rtol=1e-12, atol=1e-15)
 
 
+@pytest.mark.parametrize("jit", ["off", "on"])
+def test_panel_field_is_exact_close_to_the_walls(three_buildings, jit, monkeypatch):
+    # drones hug the grown walls: 1 to 5 cm off a panel's Gauss point, with the densities of a real solve
+    # (both signs), where the near panels' terms are large and cancel; their float32 distances, 4 m from
+    # the shift's origin, had put 1 % errors there (a 75 degree command error in paper_s3_city)
+    monkeypatch.setenv("PGFLOW_JIT", jit)
+    rng = np.random.default_rng(7)
+    solver = PanelSolver(three_buildings.triangles, ground=True, far_factor=None)
+    panels = solver.panels
+    pick = rng.integers(len(panels), size=12)
+    points = panels.gauss_points[pick, 0] + rng.uniform(0.01, 0.05, size=(12, 1)) * panels.normals[pick]
+    points = points[points[:, 2] > 0.05]
+    onset = np.zeros((len(points), len(solver), 3))
+    onset[..., 0] = 1.0
+    sigma = solver.solve(onset) + 0.3 * rng.normal(size=(len(points), len(solver)))
+    exact = solver.velocity(points, sigma)
+    got = PanelField(panels, True, np.array([-3.0, -3.0, 0.0])).velocity(points, sigma.astype(np.float32))
+    error = np.linalg.norm(got - exact, axis=1) / np.linalg.norm(exact, axis=1)
+    log.info("Gauss-point field at the walls (jit %s): worst relative error %.1e", jit, error.max())
+    assert error.max() <= 1e-3                            # measured 5.4e-4 (the Gauss points of the others)
+
+
 def test_far_field_kernel_is_consistent_with_induced_velocity(three_buildings):
     # the flow package's own hybrid evaluation and the batched one agree on one shared density
     solver = PanelSolver(three_buildings.triangles, ground=False)

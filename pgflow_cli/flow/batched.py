@@ -29,7 +29,7 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
 
-from .kernel import FAR_FIELD_FACTOR, QUADRATURE_FACTOR, Panels, _inverse_cube, _kernel
+from .kernel import FAR_FIELD_FACTOR, QUADRATURE_FACTOR, Panels, _kernel
 
 SINGLE = np.float32
 _FOUR_PI = 4.0 * np.pi
@@ -301,7 +301,8 @@ class PanelField:
         return out
 
     def velocity_apart(self, points: np.ndarray, sigma: np.ndarray, *, far: bool = False) -> tuple[np.ndarray, "NearPairs"]:
-        """:meth:`velocity` without the near pairs' exact correction, and those pairs (to correct in bulk)."""
+        """:meth:`velocity` without the near pairs (their Gauss points left out), and those pairs (to add exactly
+        in bulk)."""
         x = np.asarray(points, dtype=float)
         shifted = x - self.origin
         lifted = _lifted(shifted)
@@ -321,6 +322,9 @@ class PanelField:
             weight *= dist_sq
             per_panel = weight.reshape(len(dist_sq), sources.per_panel, self.count)
             np.divide((sigma[rows] * sources.weight)[:, None, :], per_panel, out=per_panel)   # sigma a / r^3
+            if not far and len(i):
+                # near pairs get the exact kernel alone: their float32 distances are the least precise
+                weight[i[:, None], j[:, None] + s * np.arange(3)] = 0.0
             out[rows] = shifted[rows] * weight.sum(axis=1, dtype=float)[:, None] - weight @ sources.points
         if near_rows:
             i, j = np.concatenate(near_rows), np.concatenate(near_sources)
@@ -354,12 +358,8 @@ class NearPairs:
                          np.concatenate([p.sigma for p, _, _ in parts]))
 
     def correction(self, count: int) -> np.ndarray:
-        """(count, 3): exact minus Gauss-point velocity of every pair times its density, summed per row."""
-        src, x, j = self.sources, self.points, self.panel
-        exact = _kernel(x.T, *src._pairs(j)).T                         # (p, 3)
-        delta = x[:, None, :] - src.gauss_points[j]                    # (p, 3, 3)
-        scale = (src.areas[j] / (3.0 * _FOUR_PI))[:, None] * _inverse_cube(np.einsum("pqd,pqd->pq", delta, delta))
-        change = (exact - np.einsum("pq,pqd->pd", scale, delta)) * self.sigma[:, None]
+        """(count, 3): the exact velocity of every pair times its density, summed per row."""
+        change = _kernel(self.points.T, *self.sources._pairs(self.panel)).T * self.sigma[:, None]     # (p, 3)
         out = np.zeros((count, 3))
         for d in range(3):
             out[:, d] = np.bincount(self.rows, weights=change[:, d], minlength=count)
