@@ -1178,6 +1178,8 @@ class HullBounds:
         self._normals = np.concatenate([n for n, _ in planes]).T.copy()         # (3, P) unit outward normals
         self._offsets = np.concatenate([d for _, d in planes])                  # (P,) m
         self._starts = np.cumsum([0] + [len(d) for _, d in planes[:-1]])        # (B,) first plane of each mesh
+        #: the same as (normals (3, P), offsets (P,), first plane (B,) int64), for compiled kernels
+        self.planes = (self._normals, self._offsets, self._starts.astype(np.int64))
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         """points (m, 3) -> (m, B) a lower bound of the signed distance to each mesh, m (B >= 1 meshes)."""

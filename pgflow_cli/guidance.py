@@ -58,7 +58,7 @@ import scipy.sparse.csgraph
 from pgflow_cli.flow import (FAR_FIELD_FACTOR, PanelSolver, Panels, ground_faces, ground_images,
                              point_source_normal_influence)
 from pgflow_cli.flow.batched import (SINGLE, CompressedInverse, NearPairs, PanelField, PointInfluence, body_labels,
-                                     panel_blocks)
+                                     COMPILED_ROWS, compiled_kernels, panel_blocks)
 from pgflow_cli.scenario import Drone, GuidanceConfig
 
 if TYPE_CHECKING:
@@ -135,10 +135,18 @@ class _SurfaceGuard:
     def nearest(self, x: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rows, distance, outward): the points of x (N, 3) within ``reach`` of a body's hull, their signed
         distance (k,) to the nearest such body (negative inside) and its outward direction (k, 3)."""
-        rows = np.nonzero((_box_distance(x, self._boxes) < reach).any(axis=1))[0]
-        close = self._hulls(x[rows]) < reach                                         # (rows, b)
-        keep = close.any(axis=1)
-        rows, close = rows[keep], close[keep]
+        kernels = compiled_kernels()
+        if kernels is not None:
+            close = kernels.near_bodies(np.ascontiguousarray(x, dtype=float), self._boxes, *self._hulls.planes, reach)
+            rows = np.nonzero(close.any(axis=1))[0]
+            close = close[rows]
+        else:
+            rows = np.nonzero((_box_distance(x, self._boxes) < reach).any(axis=1))[0]
+            close = self._hulls(x[rows]) < reach                                     # (rows, b)
+            keep = close.any(axis=1)
+            rows, close = rows[keep], close[keep]
+        if not len(rows):
+            return rows, np.zeros(0), np.zeros((0, 3))
         distance, outward = np.full(len(rows), np.inf), np.zeros((len(rows), 3))
         for b in np.nonzero(close.any(axis=0))[0]:
             at = np.nonzero(close[:, b])[0]
@@ -161,6 +169,9 @@ def _body_boxes(triangles: np.ndarray) -> np.ndarray:
 
 def _box_distance(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """(m, b) distance from points (m, 3) to boxes (b, 2, 3), 0 inside, m."""
+    kernels = compiled_kernels()
+    if kernels is not None:
+        return kernels.box_distance(np.ascontiguousarray(points, dtype=float), np.ascontiguousarray(boxes, dtype=float))
     dist_sq = np.zeros((len(points), len(boxes)))
     for d in range(3):
         gap = np.maximum(boxes[None, :, 0, d] - points[:, None, d], points[:, None, d] - boxes[None, :, 1, d])
@@ -177,6 +188,49 @@ def _point_flow_each(x: np.ndarray, sources: np.ndarray, strengths: np.ndarray) 
     far = dist_sq > _COINCIDENT_SQ
     scale = np.where(far, strengths, 0.0) / (_FOUR_PI * np.where(far, dist_sq, 1.0) ** 1.5)
     return scale[:, None] * delta
+
+
+def _stall(x: np.ndarray, g: np.ndarray, flow: np.ndarray, target_strength: float, stall_ratio: float,
+           cos_stall: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(distance (N,), attraction (N,), stall (N,), left (N, 3)): the command law's first half (flow.compiled.stall).
+
+    The distance to the goal, the goal sink's speed there, how far the flow
+    has stalled (0 to 1: weak against that attraction, or pointing away from
+    the goal) and the unit horizontal left of the goal direction (east where
+    the goal is straight above or below).
+    """
+    to_goal = g - x
+    distance = np.linalg.norm(to_goal, axis=1)
+    en_route = distance > 0.0
+    goal_dir = to_goal / np.where(en_route, distance, 1.0)[:, None]
+    attraction = target_strength * distance / _FOUR_PI          # the goal sink's speed at the vehicle
+    flow_speed = np.linalg.norm(flow, axis=1)
+    moving = flow_speed > 0.0
+    weak = np.clip(1.0 - flow_speed / (stall_ratio * np.where(en_route, attraction, 1.0)), 0.0, 1.0)
+    away = -np.einsum("nd,nd->n", flow, goal_dir) / np.where(moving, flow_speed, 1.0)
+    backwards = np.clip((away - cos_stall) / max(1.0 - cos_stall, np.finfo(float).eps), 0.0, 1.0)
+    stall = np.where(en_route, np.maximum(weak, np.where(moving, backwards, 0.0)), 0.0)
+    left = np.cross(_UP, goal_dir)
+    left_norm = np.linalg.norm(left, axis=1)
+    left = np.where((left_norm >= _VERTICAL_SINE)[:, None], left / np.maximum(left_norm, _VERTICAL_SINE)[:, None],
+                    _EAST)
+    return distance, attraction, stall, left
+
+
+def _command(x: np.ndarray, direction: np.ndarray, distance: np.ndarray, speed: float, braking_distance: float,
+             ground_clearance: float) -> tuple[np.ndarray, np.ndarray]:
+    """(commands (N, 3), speed caps (N,)): the command law's second half (flow.compiled.command).
+
+    The direction at the cap speed * min(d / braking_distance, 1), none where
+    it is zero; below ground_clearance the descent rate shrinks with the
+    height, so z decays and never reaches 0.
+    """
+    norm = np.linalg.norm(direction, axis=1)
+    cap = speed * np.minimum(distance / braking_distance, 1.0)
+    command = direction * (np.where(norm > 0.0, cap, 0.0) / np.where(norm > 0.0, norm, 1.0))[:, None]
+    floor = -speed * np.clip(x[:, 2] / ground_clearance, 0.0, 1.0)
+    command[:, 2] = np.maximum(command[:, 2], floor)
+    return command, cap
 
 
 class _Onsets:
@@ -256,6 +310,12 @@ class _Onsets:
 
     def _interact_direct(self, config: GuidanceConfig, radii: np.ndarray) -> None:
         """:meth:`_interact` for a few vehicles, from the pairwise differences themselves (no round-off floor)."""
+        kernels = compiled_kernels()
+        if kernels is not None:
+            self.vehicles, flow = kernels.vehicle_onsets(np.ascontiguousarray(self.x), np.ascontiguousarray(radii),
+                                                         config.vehicle_strength, config.ground)
+            self.vehicle_flow = flow
+            return
         x = self.x
         delta = x[:, None, :] - x[None, :, :]                          # (n, n, 3): x_k - x_j
         separation_sq = np.einsum("kjd,kjd->kj", delta, delta)
@@ -354,8 +414,8 @@ class _CoupledResponse:
         self.origin = np.append(solver.centroids[:, :2].mean(axis=0), 0.0)    # z = 0 keeps images exact mirrors
         self._influence = PointInfluence(panels.centroids, panels.normals, self.origin)
         self.field = PanelField(panels, config.ground, self.origin, far_factor)
-        freestream = np.array(config.freestream, dtype=float)
-        self._freestream_sigma = solver.solve_rhs(-(solver.normals @ freestream))[order].astype(SINGLE)
+        self._freestream = np.array(config.freestream, dtype=float)
+        self._freestream_sigma = solver.solve_rhs(-(solver.normals @ self._freestream))[order].astype(SINGLE)
         uniform = np.zeros((3, len(solver), 3))
         uniform[0, :, 0] = uniform[1, :, 1] = uniform[2, :, 2] = 1.0
         response = solver.solve(uniform)                                           # (3, n) east, north, up
@@ -390,23 +450,8 @@ class _CoupledResponse:
             sigma = unit[index]
             sigma *= (-onsets.q).astype(SINGLE)[:, None]
         else:
-            n, m = len(onsets.x), len(onsets.sources)
-            if onsets.vehicles is None:
-                rhs = self._unit_influence(onsets.g, mirror_goals)
-            else:
-                # goals and vehicle sources (and images) in one pass
-                sets = [onsets.g] + ([ground_images(onsets.g)] if mirror_goals else []) + [onsets.sources] + (
-                    [ground_images(onsets.sources)] if cfg.ground else [])
-                unit = self._influence(np.concatenate(sets))
-                rhs = unit[:n]
-                if mirror_goals:
-                    rhs += unit[n:2 * n]
-                vehicles = unit[(2 if mirror_goals else 1) * n:]
-                if cfg.ground:
-                    vehicles = np.add(vehicles[:m], vehicles[m:], out=vehicles[:m])
-            rhs *= (-onsets.q).astype(SINGLE)[:, None]
-            if onsets.vehicles is not None:
-                rhs -= onsets.vehicles.astype(SINGLE, copy=False) @ vehicles
+            rhs = self._influence.right_hand_sides(onsets.g, onsets.q, onsets.sources, onsets.vehicles,
+                                                   mirror_goals=mirror_goals, ground=cfg.ground)
             sigma = self.inverse.apply(rhs)
         sigma += self._freestream_sigma
         return sigma
@@ -414,6 +459,14 @@ class _CoupledResponse:
     def flow(self, onsets: _Onsets) -> np.ndarray:
         """(N, 3) velocity the buildings induce at each vehicle in response to its own onset, m/s."""
         return self.field.velocity(onsets.x, self.sigma(onsets))
+
+    def compiled_flow(self, kernels, x: np.ndarray, g: np.ndarray, radii: np.ndarray) -> np.ndarray:
+        """(N, 3) Guidance's whole flow at a few interacting vehicles in one call of flow.compiled (``kernels``)."""
+        cfg, influence, inverse, field = self.config, self._influence, self.inverse, self.field
+        return kernels.coupled_flow(x, g, radii, cfg.target_strength, cfg.vehicle_strength, cfg.ground,
+                                    cfg.ground and cfg.mirror_goals, self._freestream, influence.origin,
+                                    *influence.kernel_arrays, *inverse.kernel_arrays, self._freestream_sigma,
+                                    *field.kernel_arrays)
 
     def lateral(self, x: np.ndarray, lateral: np.ndarray) -> np.ndarray:
         """(m, 3) velocity the buildings induce at x (m, 3) for unit uniform onsets along lateral (m, 3)."""
@@ -620,6 +673,9 @@ class Guidance:
         if len(panels):
             self._response = _cached_response(tri, config, self.method, dtype)
         self.solver = None if self._response is None else self._response.solver
+        kernels = compiled_kernels()
+        if kernels is not None:
+            kernels.warm_up()                   # compiled (or loaded) now: the set-up, not a first step, pays
         self._cos_stall = np.cos(np.radians(config.stall_angle_deg))
         self._blas = None
         self._pinned = False
@@ -661,10 +717,11 @@ class Guidance:
             raise ValueError(f"{len(x)} positions for {len(self._radii)} drone radii")
         return x, g
 
+    def _vehicle_radii(self, count: int) -> np.ndarray:
+        return np.full(count, Drone.model_fields["radius"].default) if self._radii is None else self._radii
+
     def _onsets(self, x: np.ndarray, g: np.ndarray, interact: bool) -> _Onsets:
-        radii = None
-        if interact:
-            radii = np.full(len(x), Drone.model_fields["radius"].default) if self._radii is None else self._radii
+        radii = self._vehicle_radii(len(x)) if interact else None
         # thousands of vehicles in the scale mode: the pairwise arrays in float32
         return _Onsets(x, g, self.config, radii, SINGLE if self.method == "scale" else np.float64)
 
@@ -706,6 +763,11 @@ class Guidance:
             return self._flow(x, g, interact)
 
     def _flow(self, x: np.ndarray, g: np.ndarray, interact: bool) -> np.ndarray:
+        if interact and self.method == "coupled" and 0 < len(x) <= COMPILED_ROWS:
+            kernels = compiled_kernels()
+            if kernels is not None:
+                return self._response.compiled_flow(kernels, np.ascontiguousarray(x), np.ascontiguousarray(g),
+                                                    self._vehicle_radii(len(x)))
         onsets = self._onsets(x, g, interact)
         cfg = self.config
         # the goal sink -t d^3 at distance d pulls at t d / (4 pi), straight at the goal
@@ -745,36 +807,20 @@ class Guidance:
         can be passed (e.g. a reference method's flows for a few of them).
         """
         cfg = self.config
-        x = np.asarray(positions, dtype=float)
-        g = np.asarray(goals, dtype=float)
-        flow = np.asarray(flow, dtype=float)
-        to_goal = g - x
-        distance = np.linalg.norm(to_goal, axis=1)
-        en_route = distance > 0.0
-        goal_dir = to_goal / np.where(en_route, distance, 1.0)[:, None]
-        attraction = cfg.target_strength * distance / _FOUR_PI          # the goal sink's speed at the vehicle
-        flow_speed = np.linalg.norm(flow, axis=1)
-        moving = flow_speed > 0.0
-        weak = np.clip(1.0 - flow_speed / (cfg.stall_ratio * np.where(en_route, attraction, 1.0)), 0.0, 1.0)
-        away = -np.einsum("nd,nd->n", flow, goal_dir) / np.where(moving, flow_speed, 1.0)
-        backwards = np.clip((away - self._cos_stall) / max(1.0 - self._cos_stall, np.finfo(float).eps),
-                            0.0, 1.0)
-        stall = np.where(en_route, np.maximum(weak, np.where(moving, backwards, 0.0)), 0.0)
-        direction = flow.copy()
+        x = np.ascontiguousarray(positions, dtype=float)
+        g = np.ascontiguousarray(goals, dtype=float)
+        flow = np.ascontiguousarray(flow, dtype=float)
+        kernels = compiled_kernels()
+        distance, attraction, stall, left = (_stall if kernels is None else kernels.stall)(
+            x, g, flow, cfg.target_strength, cfg.stall_ratio, self._cos_stall)
+        direction = flow
         stalled = np.nonzero(stall > 0.0)[0]
         if len(stalled):
-            left = np.cross(_UP, goal_dir[stalled])
-            left_norm = np.linalg.norm(left, axis=1)
-            left = np.where((left_norm >= _VERTICAL_SINE)[:, None],
-                            left / np.maximum(left_norm, _VERTICAL_SINE)[:, None], _EAST)
             tiebreak = (cfg.tiebreak_gain * attraction[stalled] * stall[stalled])[:, None]
-            direction[stalled] += tiebreak * self._lateral_flow(x[stalled], left)
-        norm = np.linalg.norm(direction, axis=1)
-        speed = cfg.speed * np.minimum(distance / cfg.braking_distance, 1.0)
-        command = direction * (np.where(norm > 0.0, speed, 0.0) / np.where(norm > 0.0, norm, 1.0))[:, None]
-        # below ground_clearance the descent rate shrinks with the height: z decays, never reaching 0
-        floor = -cfg.speed * np.clip(x[:, 2] / cfg.ground_clearance, 0.0, 1.0)
-        command[:, 2] = np.maximum(command[:, 2], floor)
+            direction = flow.copy()
+            direction[stalled] += tiebreak * self._lateral_flow(x[stalled], left[stalled])
+        command, speed = (_command if kernels is None else kernels.command)(
+            x, direction, distance, cfg.speed, cfg.braking_distance, cfg.ground_clearance)
         if self._guard is not None:
             command = self._guarded(x, command, speed)
         return command
@@ -789,6 +835,8 @@ class Guidance:
         """
         guard = self.config.guard_distance
         candidates, distance, outward = self._guard.nearest(x, guard)
+        if not len(candidates):
+            return command
         inner = np.nonzero(distance < guard)[0]
         if not len(inner):
             return command

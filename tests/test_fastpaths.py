@@ -17,6 +17,13 @@ COUPLED = GuidanceConfig(solver="coupled")
 SCALE = GuidanceConfig(solver="scale")
 
 
+@pytest.fixture(params=["on", "off"], ids=["compiled", "numpy"])
+def jit(request, monkeypatch):
+    """Both per-step paths: flow.compiled's kernels (up to COMPILED_ROWS vehicles) and numpy's."""
+    monkeypatch.setenv("PGFLOW_JIT", request.param)
+    return request.param
+
+
 @pytest.fixture(scope="module")
 def three_buildings():
     """A block, a tower and a block 3 m apart, 632 panels once the ground faces are dropped."""
@@ -135,7 +142,7 @@ def test_far_field_kernel_is_consistent_with_induced_velocity(three_buildings):
 # ----------------------------------------------------------------- solvers
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_coupled_commands_are_within_a_hundredth_of_a_degree_of_the_reference(seed):
+def test_coupled_commands_are_within_a_hundredth_of_a_degree_of_the_reference(seed, jit):
     scene = bench_scene(3, 10, seed=seed)
     x, goals = scene.drones(10)
     guidance = Guidance(scene.triangles, COUPLED)
@@ -143,7 +150,7 @@ def test_coupled_commands_are_within_a_hundredth_of_a_degree_of_the_reference(se
     reference = ReferenceGuidance(guidance)
     expected = guidance.commands_from_flow(x, goals, reference.flow(x, goals))
     angles = angle_deg(guidance.commands(x, goals), expected)
-    log.info("coupled vs reference (seed %d): max %.2e deg", seed, angles.max())
+    log.info("coupled vs reference (seed %d, jit %s): max %.2e deg", seed, jit, angles.max())
     assert angles.max() <= 0.01                           # measured 6e-4 to 1.1e-3
 
 
@@ -151,7 +158,7 @@ def test_coupled_commands_are_within_a_hundredth_of_a_degree_of_the_reference(se
     GuidanceConfig(solver="coupled", freestream=(0.3, -0.2, 0.0), mirror_goals=True),
     GuidanceConfig(solver="coupled", ground=False),
 ], ids=["stream-mirrored-goals", "no-ground"])
-def test_coupled_flow_follows_every_onset_option(config):
+def test_coupled_flow_follows_every_onset_option(config, jit):
     scene = bench_scene(3, 8, seed=5)
     x, goals = scene.drones(8)
     guidance = Guidance(scene.triangles, config)
@@ -212,10 +219,11 @@ def test_scale_mode_with_one_cluster_is_the_coupled_solve(city):
     assert angles.max() <= 0.05
 
 
+@pytest.mark.parametrize("drones", [3, 20])
 @pytest.mark.parametrize("config", [COUPLED, SCALE], ids=["coupled", "scale"])
-def test_fast_paths_are_deterministic(config):
+def test_fast_paths_are_deterministic(config, drones, jit):
     scene = bench_scene(4, 20, seed=9)
-    x, goals = scene.drones(20)
+    x, goals = scene.drones(drones)
     first = Guidance(scene.triangles, config)
     second = Guidance(scene.triangles.copy(), config)
     expected = first.commands(x, goals)

@@ -1,7 +1,8 @@
 """Potential flow around triangle meshes: source panels and point elements.
 
-Pure numpy/scipy, no I/O. Fluid convention throughout: a positive source
-pushes flow away from itself.
+Pure numpy/scipy, no I/O of its own; compiled.py holds numba twins of the
+per-step hot paths (numba keeps their machine code in its cache). Fluid
+convention throughout: a positive source pushes flow away from itself.
 """
 
 from .elements import ground_images, point_source_normal_influence, point_source_velocity

@@ -25,10 +25,14 @@ panels or points.
 
 from __future__ import annotations
 
+import functools
+import os
+
 import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
 
+from .elements import ground_images
 from .kernel import FAR_FIELD_FACTOR, QUADRATURE_FACTOR, Panels, _kernel
 
 SINGLE = np.float32
@@ -61,6 +65,28 @@ _SMALL_BODY_FRACTION = 8
 #: rank plus oversampling; blocks whose rank reaches it get a full SVD.
 _RANK_GUESS = 24
 _OVERSAMPLING = 8
+
+
+#: Up to this many points (vehicles) per call, and sources per right-hand
+#: side, the compiled kernels of flow.compiled do the work; above it the
+#: matrix products (BLAS) below are faster.
+COMPILED_ROWS = 16
+
+
+def compiled_kernels():
+    """The module flow.compiled, or None where the environment says PGFLOW_JIT=off or numba is missing."""
+    if os.environ.get("PGFLOW_JIT", "").strip().lower() in ("0", "off", "false", "no"):
+        return None
+    return _import_compiled()
+
+
+@functools.lru_cache(maxsize=1)
+def _import_compiled():
+    try:
+        from . import compiled
+    except ImportError:
+        return None
+    return compiled
 
 
 def body_labels(triangles: np.ndarray) -> np.ndarray:
@@ -190,9 +216,38 @@ class CompressedInverse:
             stacked = (np.ascontiguousarray(np.concatenate([r for _, _, r in right[i]]), dtype=SINGLE)
                        if right[i] else None)
             self._targets.append((dense[i], np.concatenate(columns) if columns else None, stacked))
+        #: for flow.compiled: the products of :meth:`apply` as one program, its data and the rank
+        self.kernel_arrays = (*self._flattened(), self.rank)
+
+    def _flattened(self) -> tuple[np.ndarray, np.ndarray]:
+        """The products of :meth:`apply` as one program for flow.compiled.compressed_apply, in its order."""
+        program, pieces, offset = [], [], 0
+        b = self.bounds
+
+        def add(source: int, source_column: int, target: int, target_column: int, matrix: np.ndarray) -> None:
+            nonlocal offset
+            program.append((source, source_column, matrix.shape[0], target, target_column, matrix.shape[1], offset))
+            pieces.append(matrix.reshape(-1))
+            offset += matrix.size
+
+        for j, column, stacked in self._left:
+            add(0, b[j], 0, column, stacked)
+        for i, (dense, columns, stacked) in enumerate(self._targets):
+            if stacked is not None:
+                # runs of consecutive low-rank columns, each with its rows of the stacked right factors
+                starts = np.concatenate([[0], np.nonzero(np.diff(columns) != 1)[0] + 1, [len(columns)]])
+                for first, last in zip(starts[:-1], starts[1:]):
+                    add(1, int(columns[first]), 1, b[i], stacked[first:last])
+            for j, block in dense:
+                add(0, b[j], 1, b[i], block)
+        data = np.concatenate(pieces) if pieces else np.zeros(0, dtype=SINGLE)
+        return np.array(program, dtype=np.int64).reshape(-1, 7), np.ascontiguousarray(data, dtype=SINGLE)
 
     def apply(self, rhs: np.ndarray) -> np.ndarray:
         """rhs (k, n) float32 in block order -> sigma (k, n) float32 in block order."""
+        compiled = compiled_kernels() if len(rhs) <= COMPILED_ROWS else None
+        if compiled is not None:
+            return compiled.compressed_apply(np.ascontiguousarray(rhs, dtype=SINGLE), *self.kernel_arrays)
         b = self.bounds
         low = np.empty((len(rhs), self.rank), dtype=SINGLE)
         for j, column, stacked in self._left:
@@ -242,6 +297,8 @@ class PointInfluence:
         self._offset = np.ascontiguousarray(np.column_stack([-normals, np.zeros(len(c)),
                                                              np.einsum("nd,nd->n", c, normals)]).T / _FOUR_PI,
                                             dtype=SINGLE)
+        #: for flow.compiled: the shifted centroids (3, n) and the normals (3, n), float64
+        self.kernel_arrays = (np.ascontiguousarray(c.T, dtype=float), np.ascontiguousarray(normals.T, dtype=float))
         self.count = len(c)
 
     def __call__(self, sources: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -254,6 +311,38 @@ class PointInfluence:
             cube *= dist_sq
             np.divide(s[rows] @ self._offset, cube, out=out[rows])
         return out
+
+    def right_hand_sides(self, goals: np.ndarray, strengths: np.ndarray, sources: np.ndarray,
+                         vehicles: np.ndarray | None, *, mirror_goals: bool, ground: bool) -> np.ndarray:
+        """(N, n) float32: -q_k I(g_k) - sum_j vehicles[k, j] I(s_j), each vehicle's onset's normal flow.
+
+        goals (N, 3), strengths (N,) the goal sinks' q, sources (M, 3) m;
+        vehicles (N, M) the sources' strengths for each vehicle, or None;
+        the goals' ground images added if ``mirror_goals``, the sources' if ``ground``.
+        """
+        compiled = compiled_kernels() if max(len(goals), len(sources)) <= COMPILED_ROWS else None
+        if compiled is not None:
+            strengths_by_vehicle = (np.zeros((len(goals), 0)) if vehicles is None
+                                    else np.ascontiguousarray(vehicles, dtype=float))
+            return compiled.right_hand_sides(np.asarray(goals, dtype=float) - self.origin,
+                                             np.asarray(strengths, dtype=float),
+                                             np.asarray(sources, dtype=float) - self.origin, strengths_by_vehicle,
+                                             mirror_goals, ground, *self.kernel_arrays)
+        n, m = len(goals), len(sources)
+        sets = [goals] + ([ground_images(goals)] if mirror_goals else [])
+        if vehicles is not None:
+            sets += [sources] + ([ground_images(sources)] if ground else [])
+        unit = self(np.concatenate(sets))
+        rhs = unit[:n]
+        if mirror_goals:
+            rhs += unit[n:2 * n]
+        rhs *= (-np.asarray(strengths)).astype(SINGLE)[:, None]
+        if vehicles is not None:
+            influence = unit[(2 if mirror_goals else 1) * n:]
+            if ground:
+                influence = np.add(influence[:m], influence[m:], out=influence[:m])
+            rhs -= vehicles.astype(SINGLE, copy=False) @ influence
+        return rhs
 
 
 class _PointSet:
@@ -292,9 +381,18 @@ class PanelField:
         self._centroids = _PointSet(sources.centroids - origin, copies, panels.areas / _FOUR_PI)
         self._near_sq = ((QUADRATURE_FACTOR * sources.radii) ** 2).astype(SINGLE)
         self.far_distance = far_factor * float(sources.radii.max())
+        #: for flow.compiled.gauss_velocity: the Gauss points (3 points, 3, sources) shifted, float32,
+        #: their weights, the near distances and the sources' layout
+        self.kernel_arrays = (np.ascontiguousarray((sources.gauss_points - origin).transpose(1, 2, 0), dtype=SINGLE),
+                              self._gauss.weight, self._near_sq, *sources.layout)
 
     def velocity(self, points: np.ndarray, sigma: np.ndarray, *, far: bool = False) -> np.ndarray:
         """points (m, 3) m, sigma (m, n) densities (float32, one row per point) -> (m, 3) float, m/s."""
+        compiled = compiled_kernels() if len(points) <= COMPILED_ROWS and not far else None
+        if compiled is not None:
+            x = np.ascontiguousarray(points, dtype=float)
+            return compiled.gauss_velocity(x, x - self.origin, np.ascontiguousarray(sigma, dtype=SINGLE),
+                                           *self.kernel_arrays)
         out, near = self.velocity_apart(points, sigma, far=far)
         if len(near.rows):
             out += near.correction(len(out))

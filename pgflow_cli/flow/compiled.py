@@ -1,0 +1,483 @@
+"""Compiled kernels (numba) for a step of a few vehicles: the numpy path's arithmetic without its per-call cost.
+
+A guidance step of three drones among a thousand panels is a few hundred
+small numpy calls of 1 to 2 us each, so the interpreter, not the
+arithmetic, sets its cost. Each kernel here does the work of one numpy
+function (its twin, which tests/test_compiled.py holds it to) in one call:
+
+* :func:`right_hand_sides` -- batched.PointInfluence.right_hand_sides, in
+  float64 from direct differences, stored as float32;
+* :func:`compressed_apply` -- batched.CompressedInverse.apply, its blocks
+  flattened into one program of products (float32, as the BLAS path);
+* :func:`gauss_velocity` -- batched.PanelField.velocity: three Gauss points
+  per panel from float32 differences (at least QUADRATURE_FACTOR radii
+  long), the pairs closer than that by :func:`exact_velocity` (float64,
+  kernel._kernel for one pair);
+* :func:`vehicle_onsets`, :func:`stall`, :func:`command`,
+  :func:`box_distance`, :func:`near_bodies` -- guidance's per-vehicle
+  arithmetic (the vehicles' sources, the two halves of the command law, the
+  surface guard's screen);
+* :func:`coupled_flow` -- guidance's whole coupled flow from these, in one call.
+
+The flow kernels are used for at most batched.COMPILED_ROWS vehicles per
+call: for more, the numpy path's matrix products (BLAS) are faster.
+batched.compiled_kernels() gives this module, or None where the environment
+says PGFLOW_JIT=off or numba is missing: every step then runs in numpy.
+
+Numba compiles the kernels on first use and keeps the machine code in its
+cache (``__pycache__`` beside this file, or NUMBA_CACHE_DIR): a fresh install
+pays the compilation (about 6 s) once, later processes load it (about 0.2 s,
+:func:`warm_up`). This module imports numba, so it is imported only when a
+step first needs it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from .batched import _MIN_DISTANCE_SQ
+from .kernel import _SERIES_TERMS, _SERIES_U_MAX
+
+#: No exceptions on division by zero (inf, as numpy), so the loops vectorise.
+_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+
+#: Sums over thousands of sources may be reassociated (vectorised): the
+#: order then depends on the CPU's vector width, not on the inputs, so a step
+#: stays deterministic on a machine, to round-off across machines.
+_SUMS = {**_JIT, "fastmath": {"reassoc"}}
+
+_FOUR_PI = 4.0 * math.pi
+_EPSILON = float(np.finfo(np.float64).eps)
+
+_SOURCE_RHS, _SOURCE_LOW = 0, 1          # program: the products read rhs or the low-rank products
+_TARGET_LOW, _TARGET_OUT = 0, 1          # and add into the low-rank products or the result
+
+
+@numba.njit(**_JIT)
+def exact_velocity(x, j, centroids, normals, areas, radii_sq, edge_normals, edge_lengths, offsets, slack, work):
+    """(3,) exact unit-density velocity of panel j at the point x (3,): kernel._kernel for one pair.
+
+    The panel arrays are Panels.layout (component-first, panel axis last);
+    work : (9, 3) float scratch, whose row 8 is returned (no allocation per pair).
+    """
+    bc, r, gap, dot, weight, out = work[0], work[1], work[2], work[3], work[4], work[8]
+    b = work[5:8]                                     # b[k] = x - p_k
+    for d in range(3):
+        bc[d] = x[d] - centroids[d, j]
+    for k in range(3):
+        for d in range(3):
+            b[k, d] = bc[d] - offsets[k, d, j]
+        r[k] = math.sqrt(b[k, 0] * b[k, 0] + b[k, 1] * b[k, 1] + b[k, 2] * b[k, 2])
+    ref = math.sqrt(bc[0] * bc[0] + bc[1] * bc[1] + bc[2] * bc[2] + radii_sq[j])
+    for k in range(3):
+        # ref - r_k = (ref^2 - r_k^2) / (ref + r_k), a numerator free of cancellation
+        gap[k] = ((2.0 * (bc[0] * offsets[k, 0, j] + bc[1] * offsets[k, 1, j] + bc[2] * offsets[k, 2, j])
+                   + slack[k, j]) / (ref + r[k]))
+    for k in range(3):
+        n = (k + 1) % 3                               # edge k runs from p_k to p_k+1
+        s = r[k] + r[n]
+        dot[k] = b[k, 0] * b[n, 0] + b[k, 1] * b[n, 1] + b[k, 2] * b[n, 2]
+        rr = r[k] * r[n]
+        if dot[k] >= 0.0:                             # t = r r' + b.b', by the form without cancellation
+            t = rr + dot[k]
+        else:
+            c0 = b[k, 1] * b[n, 2] - b[k, 2] * b[n, 1]
+            c1 = b[k, 2] * b[n, 0] - b[k, 0] * b[n, 2]
+            c2 = b[k, 0] * b[n, 1] - b[k, 1] * b[n, 0]
+            t = (c0 * c0 + c1 * c1 + c2 * c2) / (rr - dot[k])
+        length = edge_lengths[k, j]
+        u = length / s
+        if u <= _SERIES_U_MAX:                        # far from the edge: atanh(u) - u from its series
+            u2 = u * u
+            series = 1.0 / (2 * _SERIES_TERMS + 1)
+            for term in range(_SERIES_TERMS - 1, 0, -1):
+                series *= u2
+                series += 1.0 / (2 * term + 1)
+            excess = series * u2 * u
+        else:
+            excess = 0.5 * math.log1p(length * (s + length) / t) - u
+        weight[k] = (gap[k] + gap[n]) / (s * ref) + 2.0 * excess / length
+    # Van Oosterom & Strackee: tan(Omega / 2) = b1.(b2 x b3) / denominator, b1.(b2 x b3) = 2 A h
+    triple = 2.0 * areas[j] * (bc[0] * normals[0, j] + bc[1] * normals[1, j] + bc[2] * normals[2, j])
+    triple += 0.0                                     # -0.0 -> +0.0: a point on the panel gets the n-side limit
+    denom = r[0] * r[1] * r[2] + dot[0] * r[2] + dot[1] * r[0] + dot[2] * r[1]
+    omega = 2.0 * math.atan2(triple, denom)
+    for d in range(3):
+        out[d] = ((weight[0] * edge_normals[0, d, j] + weight[1] * edge_normals[1, d, j]
+                   + weight[2] * edge_normals[2, d, j]) + omega * normals[d, j]) / _FOUR_PI
+    return out
+
+
+@numba.njit(**_SUMS)
+def gauss_velocity(x, shifted, sigma, gauss, weight, near_sq, centroids, normals, areas, radii_sq, edge_normals,
+                   edge_lengths, offsets, slack):
+    """(m, 3) velocity at points of panels with per-point densities: PanelField.velocity for a few points.
+
+    x : (m, 3) float points, m; shifted : the same less PanelField's origin
+    sigma : (m, n) float32 densities, one row per point
+    gauss : (3 Gauss points, 3, s) float32, shifted, of the s = copies * n sources
+    weight : (n,) float32, area / (3 * 4 pi); near_sq : (s,) float32, m^2
+    then the sources' Panels.layout (world coordinates, float).
+    A (point, source) pair whose first Gauss point is closer than near_sq
+    gets the exact kernel (float64), the others three point sources, from
+    float32 differences (at least QUADRATURE_FACTOR panel radii long, so
+    they keep 1e-6 of their length; the sum is float32 too).
+    """
+    m, n = sigma.shape
+    count = gauss.shape[2]
+    out = np.zeros((m, 3))
+    near = np.empty(count, dtype=np.bool_)
+    work = np.empty((9, 3))
+    floor = np.float32(_MIN_DISTANCE_SQ)
+    for i in range(m):
+        x0, x1, x2 = np.float32(shifted[i, 0]), np.float32(shifted[i, 1]), np.float32(shifted[i, 2])
+        for s in range(count):
+            d0, d1, d2 = x0 - gauss[0, 0, s], x1 - gauss[0, 1, s], x2 - gauss[0, 2, s]
+            near[s] = d0 * d0 + d1 * d1 + d2 * d2 < near_sq[s]
+        v0 = v1 = v2 = np.float32(0.0)
+        for first in range(0, count, n):                # the panels, then their images
+            for p in range(n):
+                s = first + p
+                strength = np.float32(0.0) if near[s] else sigma[i, p] * weight[p]
+                for q in range(3):
+                    d0, d1, d2 = x0 - gauss[q, 0, s], x1 - gauss[q, 1, s], x2 - gauss[q, 2, s]
+                    dist_sq = d0 * d0 + d1 * d1 + d2 * d2
+                    dist_sq = dist_sq if dist_sq > floor else floor
+                    f = strength / (dist_sq * math.sqrt(dist_sq))
+                    v0 += f * d0
+                    v1 += f * d1
+                    v2 += f * d2
+        e0 = e1 = e2 = 0.0
+        for s in range(count):
+            if near[s]:
+                u = exact_velocity(x[i], s, centroids, normals, areas, radii_sq, edge_normals, edge_lengths,
+                                   offsets, slack, work)
+                density = np.float64(sigma[i, s % n])
+                e0 += density * u[0]
+                e1 += density * u[1]
+                e2 += density * u[2]
+        out[i, 0], out[i, 1], out[i, 2] = np.float64(v0) + e0, np.float64(v1) + e1, np.float64(v2) + e2
+    return out
+
+
+@numba.njit(**_JIT)
+def right_hand_sides(goals, strengths, sources, vehicles, mirror_goals, ground, centroids, normals):
+    """(N, n) float32 right-hand sides: -q_k I(g_k) - sum_j vehicles[k, j] I(s_j), images as asked.
+
+    goals (N, 3), sources (M, 3): float, shifted as the centroids (3, n)
+    (the shift's z = 0, so ground images are mirrors in z); strengths (N,)
+    the goal sinks' q; vehicles (N, M) the sources' strengths per vehicle
+    (M = 0: none); normals (3, n). I(s)_i = n_i . (c_i - s) / (4 pi |c_i - s|^3),
+    plus the same for the image (s_x, s_y, -s_z): for the goals if
+    ``mirror_goals``, for the sources if ``ground``.
+    """
+    count, n = len(goals), centroids.shape[1]
+    unit = np.empty((len(sources), n))
+    for j in range(len(sources)):
+        _influence_row(sources[j], ground, centroids, normals, unit[j])
+    row = np.empty(n)
+    out = np.empty((count, n), dtype=np.float32)
+    for k in range(count):
+        _influence_row(goals[k], mirror_goals, centroids, normals, row)
+        q = strengths[k]
+        for i in range(n):
+            row[i] *= -q
+        for j in range(len(sources)):
+            strength = vehicles[k, j]
+            if strength != 0.0:
+                source_row = unit[j]
+                for i in range(n):
+                    row[i] -= strength * source_row[i]
+        for i in range(n):
+            out[k, i] = row[i]
+    return out
+
+
+@numba.njit(**_JIT)
+def _influence_row(point, mirror, centroids, normals, out):
+    """out (n,) = I(point) (+ I(image) if ``mirror``): a unit point source's normal velocity at the centroids."""
+    p0, p1, p2 = point[0], point[1], point[2]
+    cx, cy, cz = centroids[0], centroids[1], centroids[2]
+    nx, ny, nz = normals[0], normals[1], normals[2]
+    for i in range(len(out)):
+        d0, d1, d2 = cx[i] - p0, cy[i] - p1, cz[i] - p2
+        dist_sq = d0 * d0 + d1 * d1 + d2 * d2
+        dist_sq = dist_sq if dist_sq > _MIN_DISTANCE_SQ else _MIN_DISTANCE_SQ
+        out[i] = (nx[i] * d0 + ny[i] * d1 + nz[i] * d2) / (_FOUR_PI * dist_sq * math.sqrt(dist_sq))
+    if mirror:
+        for i in range(len(out)):
+            d0, d1, d2 = cx[i] - p0, cy[i] - p1, cz[i] + p2
+            dist_sq = d0 * d0 + d1 * d1 + d2 * d2
+            dist_sq = dist_sq if dist_sq > _MIN_DISTANCE_SQ else _MIN_DISTANCE_SQ
+            out[i] += (nx[i] * d0 + ny[i] * d1 + nz[i] * d2) / (_FOUR_PI * dist_sq * math.sqrt(dist_sq))
+
+
+@numba.njit(**_JIT)
+def compressed_apply(rhs, program, data, rank):
+    """(k, n) float32 rhs @ A^-T by CompressedInverse's program.
+
+    program : (P, 7) int64 rows (source, source column, p, target, target
+    column, q, data offset): add source[:, column:column + p] @ the block
+    (p, q) stored row-major at data[offset:] into the target's q columns;
+    source 0 is rhs and 1 the low-rank products (k, rank), target 0 those
+    products and 1 the result. Every target starts at zero; rows run in order.
+    """
+    k, n = rhs.shape
+    low = np.zeros((k, rank), dtype=np.float32)
+    out = np.zeros((k, n), dtype=np.float32)
+    for t in range(len(program)):
+        source_kind, source_column, p, target_kind, target_column, q, offset = program[t]
+        if source_kind == _SOURCE_LOW:
+            _accumulate(low, source_column, p, out, target_column, q, data, offset)
+        elif target_kind == _TARGET_LOW:
+            _accumulate(rhs, source_column, p, low, target_column, q, data, offset)
+        else:
+            _accumulate(rhs, source_column, p, out, target_column, q, data, offset)
+    return out
+
+
+@numba.njit(**_JIT)
+def _accumulate(source, source_column, p, target, target_column, q, data, offset):
+    """target[:, target_column:+q] += source[:, source_column:+p] @ the block (p, q) at data[offset:].
+
+    Four block rows at a time, read once for all k rows (which keep them in
+    L1): the target rows are loaded and stored a quarter as often.
+    """
+    k = source.shape[0]
+    a = 0
+    while a + 3 < p:
+        base = offset + a * q
+        d0, d1 = data[base:base + q], data[base + q:base + 2 * q]
+        d2, d3 = data[base + 2 * q:base + 3 * q], data[base + 3 * q:base + 4 * q]
+        for r in range(k):
+            c0, c1 = source[r, source_column + a], source[r, source_column + a + 1]
+            c2, c3 = source[r, source_column + a + 2], source[r, source_column + a + 3]
+            target_row = target[r, target_column:target_column + q]
+            for b in range(q):
+                target_row[b] += (c0 * d0[b] + c1 * d1[b]) + (c2 * d2[b] + c3 * d3[b])
+        a += 4
+    while a < p:
+        d0 = data[offset + a * q:offset + (a + 1) * q]
+        for r in range(k):
+            c0 = source[r, source_column + a]
+            target_row = target[r, target_column:target_column + q]
+            for b in range(q):
+                target_row[b] += c0 * d0[b]
+        a += 1
+
+
+
+
+@numba.njit(**_JIT)
+def coupled_flow(x, goals, radii, target_strength, vehicle_strength, ground, mirror_goals, freestream,
+                 origin, centroids, normals, program, data, rank, freestream_sigma, gauss, weight, near_sq,
+                 panel_centroids, panel_normals, areas, radii_sq, edge_normals, edge_lengths, offsets, slack):
+    """(N, 3) total flow at each of a few vehicles x (N, 3) going to goals (N, 3): guidance's coupled step in one call.
+
+    The free stream (3,), each goal's sink -target_strength d^3 (and its
+    image if ``mirror_goals``), the other vehicles' sources (Eq. 8, radii
+    (N,), with images if ``ground``) and the buildings' response: the
+    right-hand sides at the centroids (3, n) with normals (3, n), shifted by
+    origin (3,), solved by the compressed program, plus freestream_sigma
+    (n,), and evaluated by :func:`gauss_velocity` on its arrays.
+    """
+    count = len(x)
+    strengths = np.empty(count)
+    for k in range(count):
+        t0, t1, t2 = x[k, 0] - goals[k, 0], x[k, 1] - goals[k, 1], x[k, 2] - goals[k, 2]
+        d = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+        strengths[k] = -target_strength * (d * d * d)
+    vehicles, vehicle_flow = vehicle_onsets(x, radii, vehicle_strength, ground)
+    shifted = x - origin
+    rhs = right_hand_sides(goals - origin, strengths, shifted, vehicles, mirror_goals, ground, centroids, normals)
+    sigma = compressed_apply(rhs, program, data, rank)
+    for k in range(count):
+        for i in range(sigma.shape[1]):
+            sigma[k, i] += freestream_sigma[i]
+    response = gauss_velocity(x, shifted, sigma, gauss, weight, near_sq, panel_centroids, panel_normals, areas,
+                              radii_sq, edge_normals, edge_lengths, offsets, slack)
+    out = np.empty((count, 3))
+    for k in range(count):
+        for d in range(3):
+            out[k, d] = freestream[d] + target_strength * (goals[k, d] - x[k, d]) / _FOUR_PI
+        if mirror_goals:
+            d0, d1, d2 = x[k, 0] - goals[k, 0], x[k, 1] - goals[k, 1], x[k, 2] + goals[k, 2]
+            dist_sq = d0 * d0 + d1 * d1 + d2 * d2
+            if dist_sq > _COINCIDENT_SQ:
+                f = strengths[k] / (_FOUR_PI * dist_sq * math.sqrt(dist_sq))
+                out[k, 0] += f * d0
+                out[k, 1] += f * d1
+                out[k, 2] += f * d2
+        for d in range(3):
+            out[k, d] += vehicle_flow[k, d]
+            out[k, d] += response[k, d]
+    return out
+
+
+# ------------------------------------------------------- guidance's per-vehicle arithmetic
+
+#: guidance's constants (flow may not import guidance; tests/test_compiled.py checks that they agree)
+_COINCIDENT_SQ = 1e-12          # as guidance._COINCIDENT_SQ
+_VERTICAL_SINE = 1e-3           # as guidance._VERTICAL_SINE
+
+
+@numba.njit(**_JIT)
+def vehicle_onsets(x, radii, vehicle_strength, ground):
+    """(strengths (n, n), flow (n, 3)): guidance._Onsets._interact_direct for vehicles x (n, 3), radii (n,).
+
+    strengths[k, j] = vehicle_strength / max(d_kj, r_k + r_j)^3 (0 on the
+    diagonal); flow[k] is the velocity of those sources (and their ground
+    images if ``ground``) at x_k, none from within 1 micrometre.
+    """
+    n = len(x)
+    strengths = np.zeros((n, n))
+    flow = np.zeros((n, 3))
+    for k in range(n):
+        v0 = v1 = v2 = 0.0
+        for j in range(n):
+            if j == k:
+                continue
+            d0, d1, d2 = x[k, 0] - x[j, 0], x[k, 1] - x[j, 1], x[k, 2] - x[j, 2]
+            separation_sq = d0 * d0 + d1 * d1 + d2 * d2
+            contact = radii[k] + radii[j]
+            cube = max(separation_sq, contact * contact)
+            cube *= math.sqrt(cube)
+            strength = vehicle_strength / cube
+            strengths[k, j] = strength
+            if separation_sq > _COINCIDENT_SQ:
+                f = strength / (separation_sq * math.sqrt(separation_sq))
+                v0, v1, v2 = v0 + f * d0, v1 + f * d1, v2 + f * d2
+            if ground:
+                d2 = x[k, 2] + x[j, 2]                          # to the image (x_j, y_j, -z_j)
+                dist_sq = d0 * d0 + d1 * d1 + d2 * d2
+                if dist_sq > _COINCIDENT_SQ:
+                    f = strength / (dist_sq * math.sqrt(dist_sq))
+                    v0, v1, v2 = v0 + f * d0, v1 + f * d1, v2 + f * d2
+        flow[k, 0], flow[k, 1], flow[k, 2] = v0 / _FOUR_PI, v1 / _FOUR_PI, v2 / _FOUR_PI
+    return strengths, flow
+
+
+@numba.njit(**_JIT)
+def stall(x, goals, flow, target_strength, stall_ratio, cos_stall):
+    """(distance (N,), attraction (N,), stall (N,), left (N, 3)): the first half of Guidance.commands_from_flow.
+
+    distance to the goal, the goal sink's speed there, how far the flow has
+    stalled (0 to 1: weak against the attraction, or pointing away from the
+    goal) and the unit horizontal left of the goal direction (east where the
+    goal is straight above or below).
+    """
+    n = len(x)
+    distance, attraction, amount = np.empty(n), np.empty(n), np.zeros(n)
+    left = np.zeros((n, 3))
+    for k in range(n):
+        t0, t1, t2 = goals[k, 0] - x[k, 0], goals[k, 1] - x[k, 1], goals[k, 2] - x[k, 2]
+        d = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+        distance[k] = d
+        attraction[k] = target_strength * d / _FOUR_PI
+        scale = d if d > 0.0 else 1.0
+        g0, g1, g2 = t0 / scale, t1 / scale, t2 / scale
+        speed = math.sqrt(flow[k, 0] * flow[k, 0] + flow[k, 1] * flow[k, 1] + flow[k, 2] * flow[k, 2])
+        if d > 0.0:
+            weak = min(max(1.0 - speed / (stall_ratio * attraction[k]), 0.0), 1.0)
+            backwards = 0.0
+            if speed > 0.0:
+                away = -(flow[k, 0] * g0 + flow[k, 1] * g1 + flow[k, 2] * g2) / speed
+                backwards = min(max((away - cos_stall) / max(1.0 - cos_stall, _EPSILON), 0.0), 1.0)
+            amount[k] = max(weak, backwards)
+        norm = math.sqrt(g1 * g1 + g0 * g0)                      # |up x goal direction| = |(-g1, g0, 0)|
+        if norm >= _VERTICAL_SINE:
+            left[k, 0], left[k, 1] = -g1 / norm, g0 / norm
+        else:
+            left[k, 0] = 1.0
+    return distance, attraction, amount, left
+
+
+@numba.njit(**_JIT)
+def command(x, direction, distance, speed, braking_distance, ground_clearance):
+    """(commands (N, 3), speed caps (N,)): the second half of Guidance.commands_from_flow.
+
+    The direction (N, 3) at the speed cap speed * min(d / braking_distance, 1),
+    none where it is zero; below ground_clearance the descent rate is held to
+    speed * z / ground_clearance.
+    """
+    n = len(x)
+    out = np.zeros((n, 3))
+    caps = np.empty(n)
+    for k in range(n):
+        cap = speed * min(distance[k] / braking_distance, 1.0)
+        caps[k] = cap
+        norm = math.sqrt(direction[k, 0] * direction[k, 0] + direction[k, 1] * direction[k, 1]
+                         + direction[k, 2] * direction[k, 2])
+        scale = cap / norm if norm > 0.0 else 0.0
+        for d in range(3):
+            out[k, d] = direction[k, d] * scale
+        floor = -speed * min(max(x[k, 2] / ground_clearance, 0.0), 1.0)
+        out[k, 2] = max(out[k, 2], floor)
+    return out, caps
+
+
+@numba.njit(**_JIT)
+def box_distance(points, boxes):
+    """(m, b) distance from points (m, 3) to axis-aligned boxes (b, 2, 3) (low, high), 0 inside, m."""
+    out = np.empty((len(points), len(boxes)))
+    for i in range(len(points)):
+        for b in range(len(boxes)):
+            total = 0.0
+            for d in range(3):
+                gap = max(boxes[b, 0, d] - points[i, d], points[i, d] - boxes[b, 1, d], 0.0)
+                total += gap * gap
+            out[i, b] = math.sqrt(total)
+    return out
+
+
+
+@numba.njit(**_JIT)
+def near_bodies(points, boxes, normals, offsets, starts, reach):
+    """(m, B) bool: whether point i (of points (m, 3)) may be within reach of body b, as _SurfaceGuard screens.
+
+    Within reach of the body's box (boxes (B, 2, 3)) and of its hull planes
+    (geometry.HullBounds: unit normals (3, P), offsets (P,), body b's planes
+    from starts[b]), both lower bounds of the distance to the body.
+    """
+    m, count = len(points), len(boxes)
+    out = np.zeros((m, count), dtype=np.bool_)
+    for i in range(m):
+        x0, x1, x2 = points[i, 0], points[i, 1], points[i, 2]
+        for b in range(count):
+            total = 0.0
+            for d in range(3):
+                gap = max(boxes[b, 0, d] - points[i, d], points[i, d] - boxes[b, 1, d], 0.0)
+                total += gap * gap
+            if math.sqrt(total) >= reach:
+                continue
+            end = starts[b + 1] if b + 1 < count else len(offsets)
+            height = -np.inf
+            for p in range(starts[b], end):
+                height = max(height, x0 * normals[0, p] + x1 * normals[1, p] + x2 * normals[2, p] - offsets[p])
+            out[i, b] = height < reach
+    return out
+
+
+def warm_up() -> None:
+    """Compile every kernel, or load it from numba's cache, on a tiny problem: set-up, not a first step, pays."""
+    from .kernel import Panels
+
+    panels = Panels.from_triangles(np.array([[[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0]]]))
+    x = np.array([[0.2, 0.2, 1.1]])
+    one32 = np.ones(1, dtype=np.float32)
+    influence = (np.ascontiguousarray(panels.centroids.T), np.ascontiguousarray(panels.normals.T))
+    program = (np.array([[0, 0, 1, 1, 0, 1, 0]], dtype=np.int64), one32, 0)
+    field = (np.ascontiguousarray(panels.gauss_points.transpose(1, 2, 0), dtype=np.float32), one32, one32,
+             *panels.layout)
+    coupled_flow(x, x + 1.0, np.ones(1), 1.0, 1.0, True, True, np.zeros(3), np.zeros(3), *influence, *program,
+                 one32, *field)
+    gauss_velocity(x, x, np.ones((1, 1), dtype=np.float32), *field)
+    right_hand_sides(x, np.ones(1), x, np.ones((1, 1)), True, True, *influence)
+    compressed_apply(np.ones((1, 1), dtype=np.float32), *program)
+    distance, _, _, _ = stall(x, x + 1.0, x, 1.0, 1.0, 0.5)
+    command(x, x, distance, 1.0, 1.0, 1.0)
+    box_distance(x, np.zeros((1, 2, 3)))
+    near_bodies(x, np.zeros((1, 2, 3)), np.ones((3, 1)), np.zeros(1), np.zeros(1, dtype=np.int64), 1.0)

@@ -1,0 +1,193 @@
+"""The compiled kernels (flow.compiled, numba) against the numpy code they stand in for, kernel by kernel."""
+
+import numpy as np
+import pytest
+
+from pgflow_cli.bench import angle_deg, bench_scene
+from pgflow_cli.flow import PanelSolver, Panels
+from pgflow_cli.flow import compiled
+from pgflow_cli.flow.batched import COMPILED_ROWS, CompressedInverse, PanelField, PointInfluence, compiled_kernels, \
+    panel_blocks
+from pgflow_cli.flow.kernel import _kernel
+from pgflow_cli.guidance import Guidance, _command, _Onsets, _stall
+from pgflow_cli.scenario import GuidanceConfig
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """Three buildings (632 panels) and twelve drones with goals."""
+    return bench_scene(3, 12, seed=21)
+
+
+@pytest.fixture(scope="module")
+def solver(scene):
+    return PanelSolver(scene.triangles, ground=True)
+
+
+def _numpy(monkeypatch, call):
+    """call() with every step in numpy (PGFLOW_JIT=off), then the environment as it was."""
+    with monkeypatch.context() as patch:
+        patch.setenv("PGFLOW_JIT", "off")
+        assert compiled_kernels() is None
+        return call()
+
+
+def test_the_environment_switches_the_kernels_off(monkeypatch):
+    monkeypatch.delenv("PGFLOW_JIT", raising=False)
+    assert compiled_kernels() is compiled
+    for value in ("off", "0", "false", "No"):
+        monkeypatch.setenv("PGFLOW_JIT", value)
+        assert compiled_kernels() is None
+    monkeypatch.setenv("PGFLOW_JIT", "on")
+    assert compiled_kernels() is compiled
+
+
+def test_the_copied_constants_are_guidance_s():
+    from pgflow_cli import guidance
+
+    assert compiled._COINCIDENT_SQ == guidance._COINCIDENT_SQ
+    assert compiled._VERTICAL_SINE == guidance._VERTICAL_SINE
+
+
+def test_exact_velocity_is_the_kernel_for_one_pair():
+    # every branch: on the panel, by an edge, beyond a vertex, far (the atanh series), below the plane
+    rng = np.random.default_rng(1)
+    triangles = rng.normal(size=(40, 3, 3))
+    panels = Panels.from_triangles(triangles)
+    work = np.empty((9, 3))
+    checked = 0
+    for j in range(len(panels)):
+        c, radius = panels.centroids[j], panels.radii[j]
+        edge_middle = 0.5 * (triangles[j, 0] + triangles[j, 1])
+        points = np.array([c, c + 0.3 * radius * panels.normals[j], edge_middle + 0.01 * radius * rng.normal(size=3),
+                           c + 1e3 * radius * rng.normal(size=3), c - 2.0 * radius * panels.normals[j],
+                           triangles[j, 0] + 0.1 * radius * rng.normal(size=3)])
+        expected = _kernel(points.T, *panels._pairs(np.full(len(points), j))).T
+        for point, value in zip(points, expected):
+            got = compiled.exact_velocity(point, j, *panels.layout, work)
+            np.testing.assert_allclose(got, value, rtol=1e-12, atol=1e-15 * np.abs(value).max())
+            checked += 1
+    assert checked == 6 * len(panels)
+
+
+def test_gauss_velocity_is_the_panel_field(monkeypatch, solver):
+    rng = np.random.default_rng(2)
+    field = PanelField(solver.panels, True, np.array([3.0, 1.5, 0.0]))
+    pick = rng.integers(len(solver), size=COMPILED_ROWS)
+    points = solver.centroids[pick] + rng.uniform(0.03, 3.0, size=(COMPILED_ROWS, 1)) * solver.normals[pick]
+    points[:, 2] = np.abs(points[:, 2]) + 0.05
+    sigma = rng.normal(size=(COMPILED_ROWS, len(solver))).astype(np.float32)
+    expected = _numpy(monkeypatch, lambda: field.velocity(points, sigma))
+    got = field.velocity(points, sigma)
+    assert np.all(np.linalg.norm(got - expected, axis=1) <= 1e-5 * np.linalg.norm(expected, axis=1))
+    # beyond COMPILED_ROWS points the numpy path answers, identically
+    many = np.concatenate([points, points])
+    np.testing.assert_array_equal(field.velocity(many, np.concatenate([sigma, sigma])),
+                                  _numpy(monkeypatch, lambda: field.velocity(many, np.concatenate([sigma, sigma]))))
+
+
+@pytest.mark.parametrize("mirror_goals, ground", [(False, True), (True, True), (False, False)])
+@pytest.mark.parametrize("with_vehicles", [True, False])
+def test_right_hand_sides_are_the_point_influences(monkeypatch, scene, solver, mirror_goals, ground, with_vehicles):
+    influence = PointInfluence(solver.centroids, solver.normals, np.array([3.0, 1.5, 0.0]))
+    x, goals = scene.drones(5)
+    strengths = -np.linalg.norm(x - goals, axis=1) ** 3
+    vehicles = np.random.default_rng(3).uniform(0.0, 0.2, size=(5, 5)) if with_vehicles else None
+
+    def rhs():
+        return influence.right_hand_sides(goals, strengths, x, vehicles, mirror_goals=mirror_goals, ground=ground)
+
+    expected = _numpy(monkeypatch, rhs)
+    got = rhs()
+    assert got.dtype == np.float32 and got.shape == expected.shape
+    # the numpy path's float32 lifted distances carry about 1e-6 of |x|^2 (|x| about 5 m)
+    assert np.abs(got - expected).max() <= 1e-4 * np.abs(expected).max()
+
+
+def test_compressed_apply_is_the_block_products(monkeypatch, solver):
+    dense = solver.inverse_transpose()
+    inverse = CompressedInverse(dense, panel_blocks(solver.triangles))
+    rhs = np.random.default_rng(4).normal(size=(3, len(solver))).astype(np.float32)
+    expected = _numpy(monkeypatch, lambda: inverse.apply(rhs))
+    got = inverse.apply(rhs)
+    assert np.abs(got - expected).max() <= 1e-6 * np.abs(expected).max()
+    exact = (rhs.astype(float) @ dense[np.ix_(inverse.order, inverse.order)])
+    assert np.abs(got - exact).max() <= 1e-5 * np.abs(exact).max()
+
+
+@pytest.mark.parametrize("ground", [True, False])
+def test_vehicle_onsets_are_the_pairwise_sources(monkeypatch, ground):
+    rng = np.random.default_rng(5)
+    x = rng.uniform(-2.0, 2.0, size=(7, 3))
+    x[:, 2] = rng.uniform(0.3, 2.0, size=7)
+    x[3] = x[2] + [0.05, 0.0, 0.0]            # closer than contact: the strength is capped
+    x[5] = x[4]                               # coincident: no flow between them
+    config = GuidanceConfig(ground=ground)
+    radii = rng.uniform(0.05, 0.12, size=7)
+    expected = _numpy(monkeypatch, lambda: _Onsets(x, x + 1.0, config, radii))
+    got = _Onsets(x, x + 1.0, config, radii)
+    np.testing.assert_allclose(got.vehicles, expected.vehicles, rtol=1e-13)
+    np.testing.assert_allclose(got.vehicle_flow, expected.vehicle_flow, rtol=1e-12, atol=1e-15)
+    assert np.isfinite(got.vehicle_flow).all()
+
+
+def test_the_command_law_halves_are_the_numpy_ones():
+    rng = np.random.default_rng(6)
+    x = rng.uniform(-3.0, 3.0, size=(9, 3))
+    x[:, 2] = rng.uniform(0.0, 2.0, size=9)
+    goals = x + rng.normal(size=(9, 3))
+    goals[1] = x[1]                                   # at its goal
+    goals[2] = x[2] + [0.0, 0.0, 1.5]                 # straight above: east is its left
+    flow = rng.normal(size=(9, 3))
+    flow[3] = 0.0                                     # a dead stall
+    flow[4] = -(goals[4] - x[4])                      # straight away from the goal
+    flow[5] = 1e-3 * (goals[5] - x[5])                # weak
+    args = (x, goals, flow, 0.8, 0.3, np.cos(np.radians(100.0)))
+    for got, expected in zip(compiled.stall(*args), _stall(*args)):
+        np.testing.assert_allclose(got, expected, rtol=1e-14, atol=1e-15)
+    stall = _stall(*args)[2]
+    assert stall[1] == 0.0 and stall[3] == 1.0 and stall[4] == 1.0 and 0.0 < stall[5] <= 1.0
+    distance = _stall(*args)[0]
+    for got, expected in zip(compiled.command(x, flow, distance, 0.5, 0.4, 0.3),
+                             _command(x, flow, distance, 0.5, 0.4, 0.3)):
+        np.testing.assert_allclose(got, expected, rtol=1e-14, atol=1e-15)
+
+
+def test_the_guard_screen_is_the_box_and_hull_bounds(monkeypatch, scene):
+    guidance = Guidance(scene.triangles, GuidanceConfig(solver="coupled"))
+    rng = np.random.default_rng(7)
+    solver = guidance.solver
+    pick = rng.integers(len(solver), size=60)
+    x = solver.centroids[pick] + rng.uniform(-0.1, 0.3, size=(60, 1)) * solver.normals[pick]
+    for reach in (0.05, 0.2):
+        expected = _numpy(monkeypatch, lambda: guidance._guard.nearest(x, reach))
+        got = guidance._guard.nearest(x, reach)
+        assert len(expected[0]) > 0
+        for a, b in zip(got, expected):
+            np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("config", [
+    GuidanceConfig(solver="coupled"),
+    GuidanceConfig(solver="coupled", freestream=(0.3, -0.2, 0.0), mirror_goals=True),
+    GuidanceConfig(solver="coupled", ground=False),
+], ids=["defaults", "stream-mirrored-goals", "no-ground"])
+def test_the_compiled_step_is_the_numpy_step(monkeypatch, scene, config):
+    guidance = Guidance(scene.triangles, config)
+    x, goals = scene.drones(12)
+    for drones in (1, 3, 12):
+        expected_flow = _numpy(monkeypatch, lambda: guidance.flow(x[:drones], goals[:drones]))
+        flow = guidance.flow(x[:drones], goals[:drones])
+        assert np.all(np.linalg.norm(flow - expected_flow, axis=1) <= 2e-5 * np.linalg.norm(expected_flow, axis=1))
+        expected = _numpy(monkeypatch, lambda: guidance.commands(x[:drones], goals[:drones]))
+        assert angle_deg(guidance.commands(x[:drones], goals[:drones]), expected).max() <= 1e-3
+
+
+def test_warm_up_compiles_the_types_a_step_uses(scene):
+    # a step after the warm-up compiles nothing more: no first-step stall in a loop
+    guidance = Guidance(scene.triangles, GuidanceConfig(solver="coupled"))
+    kernels = [compiled.coupled_flow, compiled.stall, compiled.command, compiled.near_bodies]
+    before = [len(k.signatures) for k in kernels]
+    x, goals = scene.drones(3)
+    guidance.commands(x, goals)
+    assert [len(k.signatures) for k in kernels] == before
