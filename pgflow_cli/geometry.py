@@ -1204,6 +1204,7 @@ class ClearanceField:
     def __init__(self, meshes: Sequence[trimesh.Trimesh]):
         meshes = [m for m in meshes if len(m.faces)]
         self._n = sum(len(m.faces) for m in meshes)
+        self.kernel_arrays = None
         if not meshes:
             return
         triangles = np.concatenate([m.triangles for m in meshes])
@@ -1232,6 +1233,10 @@ class ClearanceField:
         self._plane_offset = (unit * corners[0]).sum(-1)
         self._unit = unit
         self._edge_normal, self._vertex_normal = self._pseudo_normals(meshes)
+        #: everything :meth:`nearest` reads, for a compiled twin (pgflow_cli.flow.compiled.signed_distance)
+        self.kernel_arrays = (self._origin, self._columns, self._corner_sq, self._corner_dot_edge, self._inv_edge_sq,
+                              self._edge_sq, self._inward_offset, self._plane_offset, self._unit,
+                              np.ascontiguousarray(self._edge_normal), np.ascontiguousarray(self._vertex_normal))
 
     @staticmethod
     def _pseudo_normals(meshes: Sequence[trimesh.Trimesh]) -> tuple[np.ndarray, np.ndarray]:

@@ -150,7 +150,11 @@ class _SurfaceGuard:
         distance, outward = np.full(len(rows), np.inf), np.zeros((len(rows), 3))
         for b in np.nonzero(close.any(axis=0))[0]:
             at = np.nonzero(close[:, b])[0]
-            d, u = self._fields[b].nearest(x[rows[at]])
+            if kernels is not None:
+                d, u = kernels.signed_distance(np.ascontiguousarray(x[rows[at]], dtype=float),
+                                               *self._fields[b].kernel_arrays)
+            else:
+                d, u = self._fields[b].nearest(x[rows[at]])
             better = d < distance[at]
             distance[at[better]], outward[at[better]] = d[better], u[better]
         return rows, distance, outward

@@ -1,8 +1,11 @@
 """The compiled kernels (flow.compiled, numba) against the numpy code they stand in for, kernel by kernel."""
 
+import sys
+
 import numpy as np
 import pytest
 
+import pgflow_cli.flow
 from pgflow_cli.bench import angle_deg, bench_scene
 from pgflow_cli.flow import PanelSolver, Panels
 from pgflow_cli.flow import compiled
@@ -40,6 +43,28 @@ def test_the_environment_switches_the_kernels_off(monkeypatch):
         assert compiled_kernels() is None
     monkeypatch.setenv("PGFLOW_JIT", "on")
     assert compiled_kernels() is compiled
+
+
+def test_without_numba_every_step_runs_in_numpy(monkeypatch, scene, caplog):
+    from pgflow_cli.flow import batched
+
+    x, goals = scene.drones(3)
+    expected = _numpy(monkeypatch, lambda: Guidance(scene.triangles, GuidanceConfig(solver="coupled"))
+                      .commands(x, goals))
+    monkeypatch.delenv("PGFLOW_JIT", raising=False)
+    monkeypatch.setitem(sys.modules, "numba", None)              # import numba now raises ImportError
+    monkeypatch.delitem(sys.modules, "pgflow_cli.flow.compiled")
+    monkeypatch.delattr(pgflow_cli.flow, "compiled")
+    batched._import_compiled.cache_clear()
+    try:
+        assert compiled_kernels() is None
+        assert "unavailable" in caplog.text
+        got = Guidance(scene.triangles, GuidanceConfig(solver="coupled")).commands(x, goals)
+        np.testing.assert_array_equal(got, expected)
+    finally:
+        batched._import_compiled.cache_clear()
+        monkeypatch.undo()
+    assert compiled_kernels() is not None
 
 
 def test_the_copied_constants_are_guidance_s():
@@ -163,8 +188,26 @@ def test_the_guard_screen_is_the_box_and_hull_bounds(monkeypatch, scene):
         expected = _numpy(monkeypatch, lambda: guidance._guard.nearest(x, reach))
         got = guidance._guard.nearest(x, reach)
         assert len(expected[0]) > 0
-        for a, b in zip(got, expected):
-            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(got[0], expected[0])                    # the same drones screened in
+        np.testing.assert_allclose(got[1], expected[1], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(got[2], expected[2], rtol=1e-9, atol=1e-9)
+
+
+def test_signed_distance_is_the_clearance_field():
+    from pgflow_cli.geometry import ClearanceField, box, prism
+
+    meshes = [box((2.0, 1.0, 3.0), 0.4), prism(6, 0.8, 2.0, 0.3)]
+    meshes[1].apply_translation([3.0, 0.5, 0.0])
+    field = ClearanceField(meshes)
+    rng = np.random.default_rng(8)
+    # inside, outside, near faces, edges and corners, and exactly on a vertex
+    points = np.concatenate([rng.uniform([-2, -2, -1], [5, 3, 4], size=(300, 3)), meshes[0].vertices[:4] +
+                             rng.normal(scale=0.02, size=(4, 3)), meshes[1].vertices[:1]])
+    distance, outward = compiled.signed_distance(points, *field.kernel_arrays)
+    expected_distance, expected_outward = field.nearest(points)
+    assert np.any(expected_distance < 0.0) and np.any(expected_distance > 0.0)
+    np.testing.assert_allclose(distance, expected_distance, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(outward, expected_outward, rtol=1e-9, atol=1e-9)
 
 
 @pytest.mark.parametrize("config", [
@@ -186,8 +229,11 @@ def test_the_compiled_step_is_the_numpy_step(monkeypatch, scene, config):
 def test_warm_up_compiles_the_types_a_step_uses(scene):
     # a step after the warm-up compiles nothing more: no first-step stall in a loop
     guidance = Guidance(scene.triangles, GuidanceConfig(solver="coupled"))
-    kernels = [compiled.coupled_flow, compiled.stall, compiled.command, compiled.near_bodies]
+    kernels = [compiled.coupled_flow, compiled.stall, compiled.command, compiled.near_bodies,
+               compiled.signed_distance]
     before = [len(k.signatures) for k in kernels]
     x, goals = scene.drones(3)
     guidance.commands(x, goals)
+    near_wall = guidance.solver.centroids[:3] + 0.02 * guidance.solver.normals[:3]      # inside the guard
+    guidance.commands(near_wall, goals)
     assert [len(k.signatures) for k in kernels] == before

@@ -26,6 +26,7 @@ panels or points.
 from __future__ import annotations
 
 import functools
+import logging
 import os
 
 import numpy as np
@@ -34,6 +35,8 @@ import scipy.sparse.csgraph
 
 from .elements import ground_images
 from .kernel import FAR_FIELD_FACTOR, QUADRATURE_FACTOR, Panels, _kernel
+
+log = logging.getLogger(__name__)
 
 SINGLE = np.float32
 _FOUR_PI = 4.0 * np.pi
@@ -74,7 +77,7 @@ COMPILED_ROWS = 16
 
 
 def compiled_kernels():
-    """The module flow.compiled, or None where the environment says PGFLOW_JIT=off or numba is missing."""
+    """The module flow.compiled, or None where the environment says PGFLOW_JIT=off or numba cannot run."""
     if os.environ.get("PGFLOW_JIT", "").strip().lower() in ("0", "off", "false", "no"):
         return None
     return _import_compiled()
@@ -84,7 +87,8 @@ def compiled_kernels():
 def _import_compiled():
     try:
         from . import compiled
-    except ImportError:
+    except (ImportError, RuntimeError) as error:     # no numba, or no writable place for its cache
+        log.warning("compiled kernels unavailable, every step runs in numpy: %s", error)
         return None
     return compiled
 

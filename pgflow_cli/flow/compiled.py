@@ -14,9 +14,10 @@ function (its twin, which tests/test_compiled.py holds it to) in one call:
   long), the pairs closer than that by :func:`exact_velocity` (float64,
   kernel._kernel for one pair);
 * :func:`vehicle_onsets`, :func:`stall`, :func:`command`,
-  :func:`box_distance`, :func:`near_bodies` -- guidance's per-vehicle
-  arithmetic (the vehicles' sources, the two halves of the command law, the
-  surface guard's screen);
+  :func:`box_distance`, :func:`near_bodies`, :func:`signed_distance` --
+  guidance's per-vehicle arithmetic (the vehicles' sources, the two halves of
+  the command law, the surface guard's screen and its exact distance, the
+  twin of geometry.ClearanceField.nearest);
 * :func:`coupled_flow` -- guidance's whole coupled flow from these, in one call.
 
 The flow kernels are used for at most batched.COMPILED_ROWS vehicles per
@@ -239,12 +240,13 @@ def compressed_apply(rhs, program, data, rank):
     return out
 
 
-@numba.njit(**_JIT)
+@numba.njit(**_JIT, fastmath={"contract"})
 def _accumulate(source, source_column, p, target, target_column, q, data, offset):
     """target[:, target_column:+q] += source[:, source_column:+p] @ the block (p, q) at data[offset:].
 
     Four block rows at a time, read once for all k rows (which keep them in
-    L1): the target rows are loaded and stored a quarter as often.
+    L1): the target rows are loaded and stored a quarter as often; products
+    and sums fused (FMA).
     """
     k = source.shape[0]
     a = 0
@@ -461,6 +463,70 @@ def near_bodies(points, boxes, normals, offsets, starts, reach):
     return out
 
 
+
+@numba.njit(**_JIT)
+def signed_distance(points, origin, columns, corner_sq, corner_dot_edge, inv_edge_sq, edge_sq, inward_offset,
+                    plane_offset, unit, edge_normal, vertex_normal):
+    """(distance (m,), outward (m, 3)): geometry.ClearanceField.nearest for points (m, 3), from its kernel_arrays.
+
+    The exact distance to the nearest of the field's n triangles (the foot
+    of the perpendicular inside a face, else the nearest point of an edge),
+    signed by the pseudo-normal of the nearest feature; outward is the unit
+    gradient. The arrays are the field's, with the same names.
+    """
+    m, n = len(points), len(plane_offset)
+    distance = np.empty(m)
+    outward = np.zeros((m, 3))
+    for i in range(m):
+        p0, p1, p2 = points[i, 0] - origin[0], points[i, 1] - origin[1], points[i, 2] - origin[2]
+        p_sq = p0 * p0 + p1 * p1 + p2 * p2
+        best, best_j, best_k, best_t, best_inside, best_height = np.inf, 0, 0, 0.0, False, 0.0
+        for j in range(n):
+            nearest_edge, edge_k, edge_t, inside = np.inf, 0, 0.0, True
+            for k in range(3):
+                c = k * n + j
+                to_corner_sq = (p0 * columns[0, c] + p1 * columns[1, c] + p2 * columns[2, c]) + corner_sq[c] + p_sq
+                e = 3 * n + c
+                along = (p0 * columns[0, e] + p1 * columns[1, e] + p2 * columns[2, e]) - corner_dot_edge[c]
+                t = min(max(along * inv_edge_sq[c], 0.0), 1.0)
+                to_edge_sq = to_corner_sq - (2.0 * along - t * edge_sq[c]) * t
+                if to_edge_sq < nearest_edge:
+                    nearest_edge, edge_k, edge_t = to_edge_sq, k, t
+                w = 6 * n + c
+                if (p0 * columns[0, w] + p1 * columns[1, w] + p2 * columns[2, w]) - inward_offset[c] < 0.0:
+                    inside = False
+            h = 9 * n + j
+            height = (p0 * columns[0, h] + p1 * columns[1, h] + p2 * columns[2, h]) - plane_offset[j]
+            dist_sq = height * height if inside else nearest_edge
+            if dist_sq < best:
+                best, best_j, best_k, best_t, best_inside, best_height = dist_sq, j, edge_k, edge_t, inside, height
+        j, k, t = best_j, best_k, best_t
+        if best_inside:
+            normal = unit[j]
+            o0, o1, o2 = best_height * unit[j, 0], best_height * unit[j, 1], best_height * unit[j, 2]
+        else:
+            if t <= 0.0:
+                normal = vertex_normal[j, k]
+            elif t >= 1.0:
+                normal = vertex_normal[j, (k + 1) % 3]
+            else:
+                normal = edge_normal[j, k]
+            c, e = k * n + j, 3 * n + k * n + j      # the foot: corner + t edge
+            o0 = p0 - (-0.5 * columns[0, c] + t * columns[0, e])
+            o1 = p1 - (-0.5 * columns[1, c] + t * columns[1, e])
+            o2 = p2 - (-0.5 * columns[2, c] + t * columns[2, e])
+        sign = -1.0 if o0 * normal[0] + o1 * normal[1] + o2 * normal[2] < 0.0 else 1.0
+        distance[i] = sign * math.sqrt(max(best, 0.0))
+        length = math.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
+        if length > 0.0:
+            outward[i, 0], outward[i, 1], outward[i, 2] = sign * o0 / length, sign * o1 / length, sign * o2 / length
+        else:
+            size = max(math.sqrt(normal[0] * normal[0] + normal[1] * normal[1] + normal[2] * normal[2]), 1e-300)
+            for d in range(3):
+                outward[i, d] = sign * normal[d] / size
+    return distance, outward
+
+
 def warm_up() -> None:
     """Compile every kernel, or load it from numba's cache, on a tiny problem: set-up, not a first step, pays."""
     from .kernel import Panels
@@ -481,3 +547,6 @@ def warm_up() -> None:
     command(x, x, distance, 1.0, 1.0, 1.0)
     box_distance(x, np.zeros((1, 2, 3)))
     near_bodies(x, np.zeros((1, 2, 3)), np.ones((3, 1)), np.zeros(1), np.zeros(1, dtype=np.int64), 1.0)
+    three = np.ones(3)
+    signed_distance(x, np.zeros(3), np.ones((3, 10)), three, three, three, three, three, np.zeros(1), np.ones((1, 3)),
+                    np.ones((1, 3, 3)), np.ones((1, 3, 3)))
