@@ -42,6 +42,11 @@ picks how it is computed (the physics is the same):
   coupled only to the clusters within guidance.scale_radius: for scenes of
   many buildings, where a full solve would be too large;
 - ``auto``: exact for small scenes, scale for very large ones, coupled between.
+
+For up to flow.batched.COMPILED_ROWS vehicles the coupled step, the command
+law and the surface guard run in flow.compiled's numba kernels (the same
+arithmetic in a few calls instead of a few hundred numpy calls; the numpy
+code stays as their twin and as the path without numba or with PGFLOW_JIT=off).
 """
 
 from __future__ import annotations
@@ -433,6 +438,11 @@ class _CoupledResponse:
         if config.ground:
             arms = arms + ground_images(solver.centroids) - self.base
         self.polarizability = (response * solver.areas) @ arms
+        # everything flow.compiled.coupled_flow reads besides the vehicles, in its order
+        self._kernel_arguments = (config.target_strength, config.vehicle_strength, config.ground,
+                                  config.ground and config.mirror_goals, self._freestream, self.origin,
+                                  *self._influence.kernel_arrays, *self.inverse.kernel_arrays, self._freestream_sigma,
+                                  *self.field.kernel_arrays)
         log.debug("coupled solve: %d panels in %d blocks, %.0f %% of A^-T stored", len(solver),
                   len(self.inverse.bounds) - 1, 100.0 * self.inverse.stored / len(solver) ** 2)
 
@@ -466,11 +476,7 @@ class _CoupledResponse:
 
     def compiled_flow(self, kernels, x: np.ndarray, g: np.ndarray, radii: np.ndarray) -> np.ndarray:
         """(N, 3) Guidance's whole flow at a few interacting vehicles in one call of flow.compiled (``kernels``)."""
-        cfg, influence, inverse, field = self.config, self._influence, self.inverse, self.field
-        return kernels.coupled_flow(x, g, radii, cfg.target_strength, cfg.vehicle_strength, cfg.ground,
-                                    cfg.ground and cfg.mirror_goals, self._freestream, influence.origin,
-                                    *influence.kernel_arrays, *inverse.kernel_arrays, self._freestream_sigma,
-                                    *field.kernel_arrays)
+        return kernels.coupled_flow(x, g, radii, *self._kernel_arguments)
 
     def lateral(self, x: np.ndarray, lateral: np.ndarray) -> np.ndarray:
         """(m, 3) velocity the buildings induce at x (m, 3) for unit uniform onsets along lateral (m, 3)."""

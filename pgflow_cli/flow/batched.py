@@ -76,6 +76,12 @@ _OVERSAMPLING = 8
 COMPILED_ROWS = 16
 
 
+#: The compiled solve's program: a product reads the right-hand sides or the low-rank products, and adds
+#: into the low-rank products or the result (CompressedInverse._flattened).
+FROM_RHS, FROM_LOW = 0, 1
+INTO_LOW, INTO_RESULT = 0, 1
+
+
 def compiled_kernels():
     """The module flow.compiled, or None where the environment says PGFLOW_JIT=off or numba cannot run."""
     if os.environ.get("PGFLOW_JIT", "").strip().lower() in ("0", "off", "false", "no"):
@@ -235,15 +241,15 @@ class CompressedInverse:
             offset += matrix.size
 
         for j, column, stacked in self._left:
-            add(0, b[j], 0, column, stacked)
+            add(FROM_RHS, b[j], INTO_LOW, column, stacked)
         for i, (dense, columns, stacked) in enumerate(self._targets):
             if stacked is not None:
                 # runs of consecutive low-rank columns, each with its rows of the stacked right factors
                 starts = np.concatenate([[0], np.nonzero(np.diff(columns) != 1)[0] + 1, [len(columns)]])
                 for first, last in zip(starts[:-1], starts[1:]):
-                    add(1, int(columns[first]), 1, b[i], stacked[first:last])
+                    add(FROM_LOW, int(columns[first]), INTO_RESULT, b[i], stacked[first:last])
             for j, block in dense:
-                add(0, b[j], 1, b[i], block)
+                add(FROM_RHS, b[j], INTO_RESULT, b[i], block)
         data = np.concatenate(pieces) if pieces else np.zeros(0, dtype=SINGLE)
         return np.array(program, dtype=np.int64).reshape(-1, 7), np.ascontiguousarray(data, dtype=SINGLE)
 

@@ -39,7 +39,7 @@ import math
 import numba
 import numpy as np
 
-from .batched import _MIN_DISTANCE_SQ
+from .batched import _MIN_DISTANCE_SQ, FROM_LOW, FROM_RHS, INTO_LOW, INTO_RESULT
 from .kernel import _SERIES_TERMS, _SERIES_U_MAX
 
 #: No exceptions on division by zero (inf, as numpy), so the loops vectorise.
@@ -53,8 +53,6 @@ _SUMS = {**_JIT, "fastmath": {"reassoc"}}
 _FOUR_PI = 4.0 * math.pi
 _EPSILON = float(np.finfo(np.float64).eps)
 
-_SOURCE_RHS, _SOURCE_LOW = 0, 1          # program: the products read rhs or the low-rank products
-_TARGET_LOW, _TARGET_OUT = 0, 1          # and add into the low-rank products or the result
 
 
 @numba.njit(**_JIT)
@@ -223,17 +221,18 @@ def compressed_apply(rhs, program, data, rank):
     program : (P, 7) int64 rows (source, source column, p, target, target
     column, q, data offset): add source[:, column:column + p] @ the block
     (p, q) stored row-major at data[offset:] into the target's q columns;
-    source 0 is rhs and 1 the low-rank products (k, rank), target 0 those
-    products and 1 the result. Every target starts at zero; rows run in order.
+    the source is rhs or the low-rank products (k, rank), the target those
+    products or the result (batched.FROM_*, INTO_*). Every target starts at
+    zero; rows run in order.
     """
     k, n = rhs.shape
     low = np.zeros((k, rank), dtype=np.float32)
     out = np.zeros((k, n), dtype=np.float32)
     for t in range(len(program)):
         source_kind, source_column, p, target_kind, target_column, q, offset = program[t]
-        if source_kind == _SOURCE_LOW:
+        if source_kind == FROM_LOW:
             _accumulate(low, source_column, p, out, target_column, q, data, offset)
-        elif target_kind == _TARGET_LOW:
+        elif target_kind == INTO_LOW:
             _accumulate(rhs, source_column, p, low, target_column, q, data, offset)
         else:
             _accumulate(rhs, source_column, p, out, target_column, q, data, offset)
@@ -535,7 +534,7 @@ def warm_up() -> None:
     x = np.array([[0.2, 0.2, 1.1]])
     one32 = np.ones(1, dtype=np.float32)
     influence = (np.ascontiguousarray(panels.centroids.T), np.ascontiguousarray(panels.normals.T))
-    program = (np.array([[0, 0, 1, 1, 0, 1, 0]], dtype=np.int64), one32, 0)
+    program = (np.array([[FROM_RHS, 0, 1, INTO_RESULT, 0, 1, 0]], dtype=np.int64), one32, 0)
     field = (np.ascontiguousarray(panels.gauss_points.transpose(1, 2, 0), dtype=np.float32), one32, one32,
              *panels.layout)
     coupled_flow(x, x + 1.0, np.ones(1), 1.0, 1.0, True, True, np.zeros(3), np.zeros(3), *influence, *program,
