@@ -209,9 +209,8 @@ class LogWriter:
         self._events = csv.writer(self._events_file, lineterminator="\n")
         self._name_fields = [_csv_field(name) for name in self.names]
         self._state_fields = [_csv_field(name) for name in STATE_NAMES]
-        self._goal_bytes = b""            # the goal block of the last tick, as raw bytes, and its dtype...
-        self._goal_dtype = None
-        self._goal_fields: list[str] = []  # ...and its text, per drone: goals rarely change
+        self._goal_key = None              # the goals of the last tick (bits and dtypes)...
+        self._goal_fields: list[str] = []  # ...and their text, per drone: goals rarely change
         self._write(self._log_file, ",".join(LOG_COLUMNS) + "\n")
         self._write(self._ticks_file, ",".join(TICK_COLUMNS) + "\n")
         self._events.writerow(EVENT_COLUMNS)
@@ -219,29 +218,31 @@ class LogWriter:
 
     @staticmethod
     def _write(file, text: str) -> None:
-        data = memoryview(text.encode("utf-8"))
-        while data:   # a regular file takes it all at once; a short write goes on where it stopped
-            data = data[file.write(data):]
+        data = text.encode("utf-8")
+        written = file.write(data)
+        while written < len(data):   # a regular file takes it all at once; a short write goes on where it stopped
+            written += file.write(memoryview(data)[written:])
 
     def write_tick(self, record: TickRecord) -> None:
         """Append N rows (one per drone) to ``log.csv`` and the tick's timing to ``ticks.csv``; hand both to the OS."""
         # one array as before, so every column has the dtype it always had; tolist() gives Python numbers
         values = np.concatenate([record.positions, record.velocities, record.commands, record.goals], axis=1)
         rows = values.tolist()
-        key = values[:, 9:].tobytes()   # the goals' bits: equal floats may differ in text (0.0 and -0.0)
-        if key != self._goal_bytes or values.dtype != self._goal_dtype:
-            self._goal_bytes, self._goal_dtype = key, values.dtype
+        goals = np.asarray(record.goals)
+        # the goals' bits and dtypes give their text (equal floats may differ in it: 0.0 and -0.0)
+        key = (goals.tobytes(), goals.dtype, values.dtype)
+        if key != self._goal_key:
+            self._goal_key = key
             self._goal_fields = [",".join(map(repr, row[9:])) for row in rows]
         states = record.states.tolist()
         goal_index = record.goal_index.tolist()
         ages = record.ages.tolist()
-        t = float(record.t)
-        head = f"{record.tick},{t!r},"
+        head = f"{record.tick},{float(record.t)!r},"   # both files' rows begin with it
         state_fields, goal_fields = self._state_fields, self._goal_fields
         self._write(self._log_file, "".join([
             f"{head}{name},{','.join(map(repr, rows[i][:9]))},{goal_fields[i]},{state_fields[states[i]]},"
             f"{goal_index[i]!r},{ages[i]!r}\n" for i, name in enumerate(self._name_fields)]))
-        self._write(self._ticks_file, f"{record.tick},{t!r},{record.loop_s * 1e3:.3f},"
+        self._write(self._ticks_file, f"{head}{record.loop_s * 1e3:.3f},"
                                       f"{record.guidance_s * 1e3:.3f},{record.late_s * 1e3:.3f}\n")
 
     def write_events(self, events: Sequence[Event]) -> None:

@@ -222,6 +222,9 @@ class Missions:
     follow : sequence of N target names or None
     targets : mapping name -> TargetTrack (``position(t)``, ``finished(t)``)
     config : MissionConfig
+
+    ``states`` (N,) State codes and ``goal_index`` (N,) are read by the
+    loop; they change only through :meth:`update` and :meth:`land`.
     """
 
     def __init__(self, names: Sequence[str], starts: np.ndarray, goals: Sequence[Sequence[Sequence[float]]],
@@ -249,6 +252,7 @@ class Missions:
         self.states[no_goals] = State.HOVERING
         self._hover_until[no_goals] = config.hover_s
         self._next_landing_s = float(self._hover_until.min(initial=math.inf))  # no drone lands before this
+        self._landings_begun = False   # until a drone is sent to land (update or land), none can touch down
         self._goal_rows = table.reshape(-1, 3)                                  # (N G, 3)
         self._row_start = np.arange(n) * width                                  # (N,) drone i's first row there
         self._last_slot = width - 1
@@ -296,13 +300,15 @@ class Missions:
             for i in np.flatnonzero(land_now):
                 events.append(self._event(tick, t, "landing", i, "mission complete"))
             states[land_now] = State.LANDING
+            self._landings_begun = True
 
-        landing = states == _LANDING
-        if np.count_nonzero(landing):
-            touched = landing & (positions[:, 2] <= cfg.landed_height_m)
-            for i in np.flatnonzero(touched):
-                events.append(self._event(tick, t, "landed", i, f"z = {positions[i, 2]:.3f} m"))
-            states[touched] = State.LANDED
+        if self._landings_begun:
+            landing = states == _LANDING
+            if np.count_nonzero(landing):
+                touched = landing & (positions[:, 2] <= cfg.landed_height_m)
+                for i in np.flatnonzero(touched):
+                    events.append(self._event(tick, t, "landed", i, f"z = {positions[i, 2]:.3f} m"))
+                states[touched] = State.LANDED
 
         goals = self._current.copy()
         if len(self._followers):
@@ -326,6 +332,7 @@ class Missions:
         """Switch the drones in ``mask`` (N,) to LANDING (unless landed); return who switched."""
         switch = np.asarray(mask, dtype=bool) & (self.states != State.LANDING) & (self.states != State.LANDED)
         self.states[switch] = State.LANDING
+        self._landings_begun = True
         return switch
 
     def terminal(self) -> np.ndarray:
@@ -407,12 +414,13 @@ class ContactMonitor:
 
     * at a tick with no contact, each drone gets a *room*: how far it may
       move before it could come within its radius of a building (the bound,
-      or the exact clearance where the bound is too low, less the radius) or
-      of another drone (half the spare separation, as both may move), less
+      or the exact clearance where the bound is too low, less the radius), of
+      another drone (half the spare separation, as both may move) or of the
+      arena's walls and ceiling, and of z = 0 unless it is landed, less
       :data:`CLEARANCE_BOUND_SLACK_M` for rounding;
-    * a later tick where every drone has moved less than its room since, and
-      all are inside the arena at or above z = 0, has no contact either (a
-      distance changes no faster than the points move): nothing is computed.
+    * a later tick with the same states where every drone has moved less
+      than its room since has no contact either (a distance changes no
+      faster than the points move): nothing is computed.
 
     ``clearance`` must return the clearance, or a lower bound of it where it
     is at least the radius (as :class:`pgflow_cli.sim.NearClearance` does).
@@ -435,8 +443,11 @@ class ContactMonitor:
         # inside this box nothing is outside the arena or below the ground
         self._inner_low = self.bounds[0].copy()
         self._inner_low[2] = max(self._inner_low[2], 0.0)
-        self._room = np.full(n, -np.inf)   # (N,) m each drone may move from _room_at with no contact (none yet)
+        self._inner_high = self.bounds[1].copy()
+        # (N,) m^2 the square of how far each drone may move from _room_at with no contact (0: no room, none yet)
+        self._room_sq = np.zeros(n)
         self._room_at = np.zeros((n, 3))   # (N, 3) m
+        self._room_states = b""            # the states (bytes) the rooms hold for: who is landed
         self._pair = np.zeros((n, n), dtype=bool)
         no_flags = np.zeros(n, dtype=bool)
         no_flags.flags.writeable = False
@@ -444,33 +455,43 @@ class ContactMonitor:
         self._flags = self._no_flags
         self._no_action = np.zeros(n, dtype=np.int8)
         self._no_action.flags.writeable = False   # shared by every response
+        self._no_contact = SafetyResponse(self._no_action, ())   # immutable: every tick without events returns it
 
     def _inside(self, positions: np.ndarray) -> bool:
         """True when all ``positions`` (N, 3) are inside the arena at or above z = 0 (NaN is not)."""
-        inside = (positions >= self._inner_low) & (positions <= self.bounds[1])
+        inside = (positions >= self._inner_low) & (positions <= self._inner_high)
         return np.count_nonzero(inside) == inside.size
 
-    def _keep_room(self, positions: np.ndarray, clearance_low: np.ndarray, separation: np.ndarray) -> None:
-        """Rooms at ``positions`` (N, 3) from a lower bound of each drone's clearance (N,) and the distances (N, N)."""
+    def _keep_room(self, positions: np.ndarray, clearance_low: np.ndarray, separation: np.ndarray,
+                   states: np.ndarray) -> None:
+        """Rooms at ``positions`` (N, 3) from a lower bound of each drone's clearance (N,), the distances (N, N)
+        and the ``states`` (N,), at a tick without contact."""
         pair_room = 0.5 * np.minimum.reduce(separation - self._pair_floor, axis=1, initial=np.inf)
-        self._room = np.minimum(clearance_low - self._building_floor, pair_room)
+        above_floor = positions - self._inner_low
+        # a landed drone may sit on the floor, or below it by the mocap noise: contacts() does not flag that
+        above_floor[states == _LANDED, 2] = np.inf
+        walls = np.minimum.reduce(np.minimum(above_floor, self._inner_high - positions), axis=1)
+        room = np.minimum(np.minimum(clearance_low - self._building_floor, pair_room), walls - CLEARANCE_BOUND_SLACK_M)
+        # squared, to compare with squared distances: the slack in the room is far above the rounding of squares
+        self._room_sq = np.square(np.maximum(room, 0.0))
         self._room_at = positions.copy()
+        self._room_states = states.tobytes()
 
     def check(self, view: TickView) -> SafetyResponse:
         positions = np.asarray(view.positions, dtype=float)
         if self._skips:
-            moved = positions - self._room_at
-            moved = np.sqrt(np.add.reduce(moved * moved, axis=1))
-            if np.count_nonzero(moved < self._room) == len(moved) and self._inside(positions):
-                return SafetyResponse(self._no_action, ())   # the flags are all False, as at the room's tick
-            self._room[:] = -np.inf
+            if view.states.tobytes() == self._room_states:
+                moved = positions - self._room_at
+                if np.count_nonzero(np.add.reduce(moved * moved, axis=1) < self._room_sq) == len(moved):
+                    return self._no_contact   # the flags are all False, as at the room's tick
+            self._room_sq[:] = 0.0
             separation, pair = _pairs(positions, self.radii)
             low = np.full(len(positions), np.inf) if self.clearance is None else self.clearance_bound(positions)
             clear = np.count_nonzero(low >= self._building_floor) == len(low)
             if clear and not np.count_nonzero(pair) and self._inside(positions):
                 self._pair, self._flags = pair, self._no_flags   # what contacts() would give: no flag at all
-                self._keep_room(positions, low, separation)
-                return SafetyResponse(self._no_action, ())
+                self._keep_room(positions, low, separation, view.states)
+                return self._no_contact
             c = contacts(positions, self.radii, self.bounds, None if clear else self.clearance,
                          view.states == _LANDED)
             if not clear:
@@ -493,8 +514,8 @@ class ContactMonitor:
                     events.append(Event(view.t, view.tick, kind, (self.names[i],), _contact_detail(kind, i, c, view)))
         self._flags = flags_now
         if self._skips and not any_flag:
-            self._keep_room(positions, low, c.separation)
-        return SafetyResponse(self._no_action, tuple(events))
+            self._keep_room(positions, low, c.separation, view.states)
+        return SafetyResponse(self._no_action, tuple(events)) if events else self._no_contact
 
 
 # the per-drone contact event kinds, in the order their events are recorded within a tick
@@ -590,6 +611,7 @@ class Loop:
         no_action.flags.writeable = False   # every tick's starting point: monitors' answers combine into new arrays
         no_invalid = np.zeros(n, dtype=bool)
         no_invalid.flags.writeable = False
+        guided_key = None   # the states (bytes) that is_guided and all_guided were worked out for
         tick, t, reason = 0, 0.0, "duration"
         for tick in range(last_tick + 1):
             t = tick / self.rate_hz
@@ -618,18 +640,24 @@ class Loop:
             if acting:
                 self.missions.land(actions == Action.LAND)
             states = self.missions.states.copy()
-            is_guided = (states == _FLYING) | (states == _FOLLOWING)
+            # states rarely change from one tick to the next: who is guided is worked out again only when they do
+            if (key := states.tobytes()) != guided_key:
+                guided_key = key
+                is_guided = (states == _FLYING) | (states == _FOLLOWING)
+                all_guided = np.count_nonzero(is_guided) == n
             invalid = no_invalid
             if not math.isfinite(np.add.reduce(guided, axis=None)):   # a finite sum has no NaN or inf in it
                 invalid = is_guided & ~np.logical_and.reduce(np.isfinite(guided), axis=1)
                 for i in np.flatnonzero(invalid):
                     events.append(Event(t, tick, "guidance_invalid", (self.names[i],), "non-finite command: holding"))
-            send = is_guided
             if acting or invalid is not no_invalid:
                 hold = is_guided & ((actions == Action.HOLD) | invalid)
                 states[hold] = State.HOLDING
-                send = is_guided & ~hold
-            commands = np.where(send[:, None], guided, 0.0)
+                commands = np.where((is_guided & ~hold)[:, None], guided, 0.0)
+            elif all_guided:
+                commands = guided.copy()   # what np.where gives when every drone is sent its command
+            else:
+                commands = np.where(is_guided[:, None], guided, 0.0)
             t4 = time.perf_counter()
             self.sink.send(t, commands, states)
             t5 = time.perf_counter()

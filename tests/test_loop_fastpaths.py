@@ -1,8 +1,8 @@
 """The per-tick fast paths of the loop give exactly what the plain computations give.
 
 Lower clearance bounds never exceed the clearance; the contact monitor's skipped ticks record the same events as
-checking every tick in full; the physics shortcuts are the full formula bit for bit; log rows are the bytes that
-:mod:`csv` writes.
+checking every tick in full; the physics shortcuts are the full formula bit for bit; the loop's commands are
+``np.where(guided, command, 0)`` bit for bit; log rows are the bytes that :mod:`csv` writes.
 """
 
 import csv
@@ -15,8 +15,10 @@ import trimesh
 
 from pgflow_cli.geometry import ClearanceField
 from pgflow_cli.logs import LogWriter
-from pgflow_cli.loop import ContactMonitor, State, TickRecord, TickView
-from pgflow_cli.sim import NearClearance, TelloDynamics
+from pgflow_cli.loop import (Action, ContactMonitor, Loop, MissionConfig, Missions, SafetyResponse, State,
+                             TickRecord, TickView)
+from pgflow_cli.scenario import SimConfig
+from pgflow_cli.sim import NearClearance, SimulatedDrones, TelloDynamics
 
 BOUNDS = np.array([[-3.0, -3.0, 0.0], [3.0, 3.0, 2.5]])
 
@@ -100,6 +102,140 @@ def test_a_contact_that_ends_and_begins_again_is_recorded_again():
     # the box's nearest face is 0.3 m from its centre (half of its 0.6 m width)
     assert kinds == [[], [("collision_building", "clearance -0.300 m")], [], [("collision_building",
                                                                                  "clearance -0.300 m")]]
+
+
+class CountingBound:
+    """The cheap clearance bound, counting its calls: one per tick that the contact monitor does not skip."""
+
+    def __init__(self, bound):
+        self.bound, self.calls = bound, 0
+
+    def __call__(self, points):
+        self.calls += 1
+        return self.bound(points)
+
+
+def test_rooms_end_at_the_walls_the_ceiling_and_the_floor_unless_landed():
+    near = NearClearance(buildings(), reach_m=0.5)
+    names, radii = ("d0", "d1", "d2"), np.array([0.15, 0.2, 0.1])
+    bound = CountingBound(near.lower_bound)
+    full = ContactMonitor(names, radii, BOUNDS, near)
+    fast = ContactMonitor(names, radii, BOUNDS, near, bound)
+    # d0 goes out through the +x wall and back, then up through the ceiling; d1 down through the floor and back
+    # up; d2 sits landed on the floor, then 3 mm below it (mocap noise), and takes off from there at tick 300
+    pos = np.array([[2.5, -0.5, 1.0], [-0.5, 2.0, 1.0], [2.0, -2.5, 0.0]])
+    states = np.array([State.FLYING, State.FLYING, State.LANDED], dtype=np.int8)
+    velocity = {100: [[0.007, 0, 0], [0, 0, -0.015], [0, 0, 0]], 200: [[-0.007, 0, 0], [0, 0, 0.015], [0, 0, 0]],
+                300: [[0, 0, 0.017], [0, 0, 0], [0, 0, 0.01]]}
+    onsets, still_ticks_computed = [], 0
+    for k in range(400):
+        pos = pos + np.array(velocity.get(k // 100 * 100, np.zeros((3, 3))))
+        if 100 <= k <= 300:
+            pos[2, 2] = -0.003 * (k % 2 == 0)
+        if k == 300:
+            states[2] = State.FLYING
+        calls = bound.calls
+        view = TickView(k, k / 40, names, pos.copy(), np.zeros((3, 3)), np.zeros(3), states.copy(), pos.copy())
+        expected, got = full.check(view), fast.check(view)
+        assert [(e.kind, e.drones, e.detail) for e in got.events] == [(e.kind, e.drones, e.detail)
+                                                                      for e in expected.events]
+        onsets += [(e.kind, e.drones[0], e.tick) for e in expected.events]
+        if 0 < k < 100:
+            still_ticks_computed += bound.calls - calls
+    # d0 is past x = 3 after 72 steps of 7 mm (tick 171); d1 below z = 0 after 67 of 15 mm (tick 166); d2 is
+    # flying 3 mm below the floor at tick 300 (landed there, it had no contact); d0 above 2.5 m after 89 of 17 mm
+    assert onsets == [("collision_ground", "d1", 166), ("geofence_breach", "d1", 166),
+                      ("geofence_breach", "d0", 171), ("collision_ground", "d2", 300),
+                      ("geofence_breach", "d2", 300), ("geofence_breach", "d0", 388)]
+    assert still_ticks_computed == 0   # standing still, landed on the floor included: every tick is skipped
+
+
+class RecordedLaw:
+    """Straight at the goal at 0.5 m/s, braking within 0.5 m, with z = -0.0 (a bit the loop must keep)."""
+
+    def __init__(self):
+        self.outputs = []
+
+    def commands(self, positions, goals):
+        offset = goals - positions
+        distance = np.linalg.norm(offset, axis=1, keepdims=True)
+        out = offset / np.maximum(distance, 1e-12) * 0.5 * np.minimum(1.0, distance / 0.5)
+        out[:, 2] = -0.0
+        self.outputs.append(out.copy())
+        return out
+
+
+class HoldDrone:
+    """Holds one drone from tick ``first`` to tick ``last``."""
+
+    def __init__(self, drone, first, last):
+        self.drone, self.first, self.last = drone, first, last
+
+    def check(self, view):
+        actions = np.zeros(len(view.names), dtype=np.int8)
+        actions[self.drone] = Action.HOLD if self.first <= view.tick <= self.last else Action.NONE
+        return SafetyResponse(actions)
+
+
+class KeepTicks:
+    def __init__(self):
+        self.ticks = []
+
+    def write_tick(self, record):
+        self.ticks.append(record)
+
+    def write_events(self, events):
+        pass
+
+
+def test_loop_commands_are_the_guided_drones_commands_bit_for_bit_and_zero_for_the_others():
+    starts = np.array([[0.0, 0.0, 1.0], [0.0, 2.0, 1.0]])
+    goals = [[[1.5, 0.0, 1.0], [0.0, 0.0, 1.0]], [[0.5, 2.0, 1.0]]]
+    law, recorder = RecordedLaw(), KeepTicks()
+    drones = SimulatedDrones(starts, SimConfig(), 1 / 40, seed=0)
+    missions = Missions(("d0", "d1"), starts, goals, [None, None], {}, MissionConfig(hover_s=0.5))
+    loop = Loop(("d0", "d1"), drones, drones, law, missions, 40, monitors=(HoldDrone(0, 20, 29),), recorder=recorder)
+    result = loop.run(30.0)
+    assert result.reason == "done" and len(recorder.ticks) == len(law.outputs) == result.ticks
+    kinds = {"all guided": 0, "some guided": 0}
+    for record, out in zip(recorder.ticks, law.outputs):
+        guided = (record.states == State.FLYING) | (record.states == State.FOLLOWING)
+        assert record.commands.tobytes() == np.where(guided[:, None], out, 0.0).tobytes()
+        kinds["all guided" if guided.all() else "some guided"] += 1
+    seen = {int(s) for r in recorder.ticks for s in r.states}
+    assert seen == {State.FLYING, State.HOVERING, State.LANDING, State.LANDED, State.HOLDING}
+    assert [r.states[0] for r in recorder.ticks[20:30]] == [State.HOLDING] * 10
+    assert kinds["all guided"] > 20 and kinds["some guided"] > 20
+
+
+class LandDrone:
+    """Lands one drone from loop time ``t`` on."""
+
+    def __init__(self, drone, t):
+        self.drone, self.t = drone, t
+
+    def check(self, view):
+        actions = np.zeros(len(view.names), dtype=np.int8)
+        actions[self.drone] = Action.LAND if view.t >= self.t else Action.NONE
+        return SafetyResponse(actions)
+
+
+def test_a_drone_a_monitor_lands_is_landed_at_the_first_tick_at_the_landed_height():
+    starts = np.array([[0.0, 0.0, 1.0], [0.0, 2.0, 1.0]])
+    recorder = KeepTicks()
+    drones = SimulatedDrones(starts, SimConfig(), 1 / 40, seed=0)
+    # the other drone's goal is 4 m away at 0.5 m/s: no mission lands anyone within the 6 s
+    missions = Missions(("d0", "d1"), starts, [[[4.0, 0.0, 1.0]], [[4.0, 2.0, 1.0]]], [None, None], {},
+                        MissionConfig())
+    loop = Loop(("d0", "d1"), drones, drones, RecordedLaw(), missions, 40, monitors=(LandDrone(0, 1.0),),
+                recorder=recorder)
+    result = loop.run(6.0)
+    assert [(e.kind, e.drones) for e in result.events] == [("landed", ("d0",))]
+    z = [r.positions[0, 2] for r in recorder.ticks]
+    tick = result.events[0].tick
+    assert z[tick] <= 0.1 < z[tick - 1] and recorder.ticks[tick].states[0] == State.LANDED
+    # 0.9 m down at the 0.4 m/s land speed, after the velocity lag: a little over 2.25 s after t = 1 s
+    assert 1.0 + 2.25 < tick / 40 < 1.0 + 2.25 + 0.5
 
 
 def reference_step(dynamics, position, velocity, command, dt_s):
