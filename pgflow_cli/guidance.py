@@ -683,9 +683,7 @@ class Guidance:
         if len(panels):
             self._response = _cached_response(tri, config, self.method, dtype)
         self.solver = None if self._response is None else self._response.solver
-        kernels = compiled_kernels()
-        if kernels is not None:
-            kernels.warm_up()                   # compiled (or loaded) now: the set-up, not a first step, pays
+        compiled_kernels()                      # compiled (or loaded) now: the set-up, not a first step, pays
         self._cos_stall = np.cos(np.radians(config.stall_angle_deg))
         self._blas = None
         self._pinned = False

@@ -67,6 +67,29 @@ def test_without_numba_every_step_runs_in_numpy(monkeypatch, scene, caplog):
     assert compiled_kernels() is not None
 
 
+def test_a_kernel_that_does_not_compile_leaves_numpy(monkeypatch, scene, caplog):
+    from pgflow_cli.flow import batched
+
+    def fails():
+        raise RuntimeError("no code for this CPU")
+
+    x, goals = scene.drones(3)
+    expected = _numpy(monkeypatch, lambda: Guidance(scene.triangles, GuidanceConfig(solver="coupled"))
+                      .commands(x, goals))
+    monkeypatch.delenv("PGFLOW_JIT", raising=False)
+    monkeypatch.setattr(compiled, "warm_up", fails)
+    batched._import_compiled.cache_clear()
+    try:
+        got = Guidance(scene.triangles, GuidanceConfig(solver="coupled")).commands(x, goals)
+        assert compiled_kernels() is None
+        assert "no code for this CPU" in caplog.text
+        np.testing.assert_array_equal(got, expected)
+    finally:
+        monkeypatch.undo()
+        batched._import_compiled.cache_clear()
+    assert compiled_kernels() is compiled
+
+
 def test_the_copied_constants_are_guidance_s():
     from pgflow_cli import guidance
 

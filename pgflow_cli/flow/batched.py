@@ -83,7 +83,8 @@ INTO_LOW, INTO_RESULT = 0, 1
 
 
 def compiled_kernels():
-    """The module flow.compiled, or None where the environment says PGFLOW_JIT=off or numba cannot run."""
+    """The module flow.compiled, its kernels ready, or None where the environment says PGFLOW_JIT=off or they
+    cannot be compiled here (the first call of a process compiles or loads them)."""
     if os.environ.get("PGFLOW_JIT", "").strip().lower() in ("0", "off", "false", "no"):
         return None
     return _import_compiled()
@@ -91,10 +92,13 @@ def compiled_kernels():
 
 @functools.lru_cache(maxsize=1)
 def _import_compiled():
+    """flow.compiled with every kernel compiled (or loaded from numba's cache) once per process, or None."""
     try:
         from . import compiled
-    except (ImportError, RuntimeError) as error:     # no numba, or no writable place for its cache
-        log.warning("compiled kernels unavailable, every step runs in numpy: %s", error)
+
+        compiled.warm_up()
+    except Exception as error:   # no numba, no writable place for its cache, or a kernel that does not compile here
+        log.warning("compiled kernels unavailable, every step runs in numpy: %s: %s", type(error).__name__, error)
         return None
     return compiled
 

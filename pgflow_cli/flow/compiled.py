@@ -527,7 +527,8 @@ def signed_distance(points, origin, columns, corner_sq, corner_dot_edge, inv_edg
 
 
 def warm_up() -> None:
-    """Compile every kernel, or load it from numba's cache, on a tiny problem: set-up, not a first step, pays."""
+    """Compile every kernel, or load it from numba's cache, on a tiny problem (batched.compiled_kernels does,
+    once per process): the set-up, not a first step, pays."""
     from .kernel import Panels
 
     panels = Panels.from_triangles(np.array([[[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0]]]))
