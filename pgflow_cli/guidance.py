@@ -670,7 +670,7 @@ class Guidance:
         if config.ground and self._freestream[2] != 0.0:
             raise ValueError("guidance.freestream must be horizontal when guidance.ground is on "
                              "(a vertical stream would cross the ground wall)")
-        self._radii = None if drone_radii is None else np.asarray(drone_radii, dtype=float).reshape(-1)
+        self._radii = None if drone_radii is None else np.ascontiguousarray(drone_radii, dtype=float).reshape(-1)
         if self._radii is not None and np.any(~(self._radii > 0.0)):
             raise ValueError("drone radii must be positive")
         tri = np.asarray(triangles, dtype=float).reshape(-1, 3, 3)

@@ -242,18 +242,22 @@ def test_the_compiled_step_is_the_numpy_step(monkeypatch, scene, config):
     guidance = Guidance(scene.triangles, config)
     x, goals = scene.drones(12)
     for drones in (1, 3, 12):
-        expected_flow = _numpy(monkeypatch, lambda: guidance.flow(x[:drones], goals[:drones]))
-        flow = guidance.flow(x[:drones], goals[:drones])
-        assert np.all(np.linalg.norm(flow - expected_flow, axis=1) <= 2e-5 * np.linalg.norm(expected_flow, axis=1))
-        expected = _numpy(monkeypatch, lambda: guidance.commands(x[:drones], goals[:drones]))
-        assert angle_deg(guidance.commands(x[:drones], goals[:drones]), expected).max() <= 1e-3
+        for interact in (True, False):                   # False: lone drones (streamlines), each its own goal
+            expected_flow = _numpy(monkeypatch, lambda: guidance.flow(x[:drones], goals[:drones], interact=interact))
+            flow = guidance.flow(x[:drones], goals[:drones], interact=interact)
+            assert np.all(np.linalg.norm(flow - expected_flow, axis=1)
+                          <= 2e-5 * np.linalg.norm(expected_flow, axis=1))
+            expected = _numpy(monkeypatch, lambda: guidance.commands(x[:drones], goals[:drones], interact=interact))
+            assert angle_deg(guidance.commands(x[:drones], goals[:drones], interact=interact), expected).max() <= 1e-3
 
 
-def test_warm_up_compiles_the_types_a_step_uses(scene):
-    # a step after the warm-up compiles nothing more: no first-step stall in a loop
-    guidance = Guidance(scene.triangles, GuidanceConfig(solver="coupled"))
+@pytest.mark.parametrize("solver", ["coupled", "exact"])
+def test_warm_up_compiles_the_types_a_step_uses(scene, solver):
+    # a step after the warm-up compiles nothing more: no first-step stall in a loop (numba's cache warm or not)
+    guidance = Guidance(scene.triangles, GuidanceConfig(solver=solver, exact_panels=1000),
+                        drone_radii=np.full((3, 2), 0.1)[:, 0])            # radii given as a strided view
     kernels = [compiled.coupled_flow, compiled.stall, compiled.command, compiled.near_bodies,
-               compiled.signed_distance]
+               compiled.signed_distance, compiled.vehicle_onsets]
     before = [len(k.signatures) for k in kernels]
     x, goals = scene.drones(3)
     guidance.commands(x, goals)

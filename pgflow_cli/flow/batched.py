@@ -336,12 +336,15 @@ class PointInfluence:
         """
         compiled = compiled_kernels() if max(len(goals), len(sources)) <= COMPILED_ROWS else None
         if compiled is not None:
-            strengths_by_vehicle = (np.zeros((len(goals), 0)) if vehicles is None
-                                    else np.ascontiguousarray(vehicles, dtype=float))
+            if vehicles is None:                   # no vehicle sources: none are read
+                sources, vehicles = np.zeros((0, 3)), np.zeros((len(goals), 0))
+            if np.shape(vehicles) != (len(goals), len(sources)):
+                raise ValueError(f"vehicles must have shape ({len(goals)}, {len(sources)}), got {np.shape(vehicles)}")
             return compiled.right_hand_sides(np.asarray(goals, dtype=float) - self.origin,
                                              np.asarray(strengths, dtype=float),
-                                             np.asarray(sources, dtype=float) - self.origin, strengths_by_vehicle,
-                                             mirror_goals, ground, *self.kernel_arrays)
+                                             np.asarray(sources, dtype=float) - self.origin,
+                                             np.ascontiguousarray(vehicles, dtype=float), mirror_goals, ground,
+                                             *self.kernel_arrays)
         n, m = len(goals), len(sources)
         sets = [goals] + ([ground_images(goals)] if mirror_goals else [])
         if vehicles is not None:

@@ -169,13 +169,13 @@ def right_hand_sides(goals, strengths, sources, vehicles, mirror_goals, ground, 
     goals (N, 3), sources (M, 3): float, shifted as the centroids (3, n)
     (the shift's z = 0, so ground images are mirrors in z); strengths (N,)
     the goal sinks' q; vehicles (N, M) the sources' strengths per vehicle
-    (M = 0: none); normals (3, n). I(s)_i = n_i . (c_i - s) / (4 pi |c_i - s|^3),
+    (M = 0: none, whatever sources holds); normals (3, n). I(s)_i = n_i . (c_i - s) / (4 pi |c_i - s|^3),
     plus the same for the image (s_x, s_y, -s_z): for the goals if
     ``mirror_goals``, for the sources if ``ground``.
     """
-    count, n = len(goals), centroids.shape[1]
-    unit = np.empty((len(sources), n))
-    for j in range(len(sources)):
+    count, n, m = len(goals), centroids.shape[1], vehicles.shape[1]
+    unit = np.empty((m, n))
+    for j in range(m):
         _influence_row(sources[j], ground, centroids, normals, unit[j])
     row = np.empty(n)
     out = np.empty((count, n), dtype=np.float32)
@@ -184,7 +184,7 @@ def right_hand_sides(goals, strengths, sources, vehicles, mirror_goals, ground, 
         q = strengths[k]
         for i in range(n):
             row[i] *= -q
-        for j in range(len(sources)):
+        for j in range(m):
             strength = vehicles[k, j]
             if strength != 0.0:
                 source_row = unit[j]
@@ -543,6 +543,7 @@ def warm_up() -> None:
     gauss_velocity(x, x, np.ones((1, 1), dtype=np.float32), *field)
     right_hand_sides(x, np.ones(1), x, np.ones((1, 1)), True, True, *influence)
     compressed_apply(np.ones((1, 1), dtype=np.float32), *program)
+    vehicle_onsets(x, np.ones(1), 1.0, True)
     distance, _, _, _ = stall(x, x + 1.0, x, 1.0, 1.0, 0.5)
     command(x, x, distance, 1.0, 1.0, 1.0)
     box_distance(x, np.zeros((1, 2, 3)))
