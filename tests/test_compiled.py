@@ -128,6 +128,8 @@ def test_gauss_velocity_is_the_panel_field(monkeypatch, solver):
     expected = _numpy(monkeypatch, lambda: field.velocity(points, sigma))
     got = field.velocity(points, sigma)
     assert np.all(np.linalg.norm(got - expected, axis=1) <= 1e-5 * np.linalg.norm(expected, axis=1))
+    with pytest.raises(ValueError, match="sigma"):          # the kernel reads unchecked: the wrapper checks
+        field.velocity(points, sigma[:, :-1])
     # beyond COMPILED_ROWS points the numpy path answers, identically
     many = np.concatenate([points, points])
     np.testing.assert_array_equal(field.velocity(many, np.concatenate([sigma, sigma])),
@@ -159,6 +161,8 @@ def test_compressed_apply_is_the_block_products(monkeypatch, solver):
     expected = _numpy(monkeypatch, lambda: inverse.apply(rhs))
     got = inverse.apply(rhs)
     assert np.abs(got - expected).max() <= 1e-6 * np.abs(expected).max()
+    with pytest.raises(ValueError, match="rhs"):
+        inverse.apply(rhs[:, :-1])
     exact = (rhs.astype(float) @ dense[np.ix_(inverse.order, inverse.order)])
     assert np.abs(got - exact).max() <= 1e-5 * np.abs(exact).max()
 

@@ -261,6 +261,8 @@ class CompressedInverse:
         """rhs (k, n) float32 in block order -> sigma (k, n) float32 in block order."""
         compiled = compiled_kernels() if len(rhs) <= COMPILED_ROWS else None
         if compiled is not None:
+            if np.ndim(rhs) != 2 or np.shape(rhs)[1] != self.size:      # the kernel reads unchecked
+                raise ValueError(f"rhs must have shape (k, {self.size}), got {np.shape(rhs)}")
             return compiled.compressed_apply(np.ascontiguousarray(rhs, dtype=SINGLE), *self.kernel_arrays)
         b = self.bounds
         low = np.empty((len(rhs), self.rank), dtype=SINGLE)
@@ -338,8 +340,9 @@ class PointInfluence:
         if compiled is not None:
             if vehicles is None:                   # no vehicle sources: none are read
                 sources, vehicles = np.zeros((0, 3)), np.zeros((len(goals), 0))
-            if np.shape(vehicles) != (len(goals), len(sources)):
-                raise ValueError(f"vehicles must have shape ({len(goals)}, {len(sources)}), got {np.shape(vehicles)}")
+            if np.shape(vehicles) != (len(goals), len(sources)) or np.shape(strengths) != (len(goals),):
+                raise ValueError(f"strengths ({len(goals)},) and vehicles ({len(goals)}, {len(sources)}) expected, "
+                                 f"got {np.shape(strengths)} and {np.shape(vehicles)}")   # the kernel reads unchecked
             return compiled.right_hand_sides(np.asarray(goals, dtype=float) - self.origin,
                                              np.asarray(strengths, dtype=float),
                                              np.asarray(sources, dtype=float) - self.origin,
@@ -408,6 +411,9 @@ class PanelField:
         compiled = compiled_kernels() if len(points) <= COMPILED_ROWS and not far else None
         if compiled is not None:
             x = np.ascontiguousarray(points, dtype=float)
+            if x.ndim != 2 or x.shape[1] != 3 or np.shape(sigma) != (len(x), self.count):   # read unchecked
+                raise ValueError(f"points (m, 3) and sigma (m, {self.count}) expected, got {x.shape} and "
+                                 f"{np.shape(sigma)}")
             return compiled.gauss_velocity(x, x - self.origin, np.ascontiguousarray(sigma, dtype=SINGLE),
                                            *self.kernel_arrays)
         out, near = self.velocity_apart(points, sigma, far=far)
