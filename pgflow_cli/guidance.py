@@ -446,13 +446,6 @@ class _CoupledResponse:
         log.debug("coupled solve: %d panels in %d blocks, %.0f %% of A^-T stored", len(solver),
                   len(self.inverse.bounds) - 1, 100.0 * self.inverse.stored / len(solver) ** 2)
 
-    def _unit_influence(self, points: np.ndarray, mirror: bool) -> np.ndarray:
-        """(m, n) float32 normal velocity at the centroids of unit sources at points (m, 3) (plus images)."""
-        if not mirror:
-            return self._influence(points)
-        both = self._influence(np.concatenate([points, ground_images(points)]))
-        return np.add(both[:len(points)], both[len(points):], out=both[:len(points)])
-
     def sigma(self, onsets: _Onsets) -> np.ndarray:
         """(N, n) float32 densities, in block order, answering each vehicle's own onset."""
         cfg = self.config
@@ -460,7 +453,7 @@ class _CoupledResponse:
         shared = onsets.shared_goals()
         if shared is not None:
             unique, index = shared
-            unit = self.inverse.apply(self._unit_influence(unique, mirror_goals))   # (u, n)
+            unit = self.inverse.apply(self._influence.with_images(unique, mirror_goals))   # (u, n)
             sigma = unit[index]
             sigma *= (-onsets.q).astype(SINGLE)[:, None]
         else:

@@ -50,15 +50,15 @@ def test_lower_bound_never_exceeds_the_clearance_and_is_exact_off_a_face():
     assert near.lower_bound(np.array([[0.8, -1.5, 1.0]]))[0] < 0 < exact(np.array([[0.8, -1.5, 1.0]]))[0]
 
 
-class CountingClearance:
-    """The exact clearance, counting its calls (the skipped ticks do not call it)."""
+class Counting:
+    """A clearance or its bound, counting its calls (the ticks the contact monitor skips do not call it)."""
 
-    def __init__(self, near):
-        self.near, self.calls = near, 0
+    def __init__(self, function):
+        self.function, self.calls = function, 0
 
     def __call__(self, points):
         self.calls += 1
-        return self.near(points)
+        return self.function(points)
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
@@ -68,7 +68,7 @@ def test_contact_monitor_that_skips_records_what_checking_every_tick_records(see
     n, ticks = 3, 1500
     names = [f"d{i}" for i in range(n)]
     radii = np.array([0.15, 0.2, 0.1])
-    skipping = CountingClearance(near)
+    skipping = Counting(near)
     full = ContactMonitor(names, radii, BOUNDS, near)
     fast = ContactMonitor(names, radii, BOUNDS, skipping, near.lower_bound)
     # walk at 2 cm a tick towards random aims: into and through the buildings, out of the arena, into each other
@@ -104,21 +104,10 @@ def test_a_contact_that_ends_and_begins_again_is_recorded_again():
                                                                                  "clearance -0.300 m")]]
 
 
-class CountingBound:
-    """The cheap clearance bound, counting its calls: one per tick that the contact monitor does not skip."""
-
-    def __init__(self, bound):
-        self.bound, self.calls = bound, 0
-
-    def __call__(self, points):
-        self.calls += 1
-        return self.bound(points)
-
-
 def test_rooms_end_at_the_walls_the_ceiling_and_the_floor_unless_landed():
     near = NearClearance(buildings(), reach_m=0.5)
     names, radii = ("d0", "d1", "d2"), np.array([0.15, 0.2, 0.1])
-    bound = CountingBound(near.lower_bound)
+    bound = Counting(near.lower_bound)
     full = ContactMonitor(names, radii, BOUNDS, near)
     fast = ContactMonitor(names, radii, BOUNDS, near, bound)
     # d0 goes out through the +x wall and back, then up through the ceiling; d1 down through the floor and back

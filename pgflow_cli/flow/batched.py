@@ -328,6 +328,13 @@ class PointInfluence:
             np.divide(s[rows] @ self._offset, cube, out=out[rows])
         return out
 
+    def with_images(self, points: np.ndarray, mirror: bool) -> np.ndarray:
+        """(m, n) float32: :meth:`__call__` for points (m, 3), plus their ground images' if ``mirror``."""
+        if not mirror:
+            return self(points)
+        both = self(np.concatenate([points, ground_images(points)]))
+        return np.add(both[:len(points)], both[len(points):], out=both[:len(points)])
+
     def right_hand_sides(self, goals: np.ndarray, strengths: np.ndarray, sources: np.ndarray,
                          vehicles: np.ndarray | None, *, mirror_goals: bool, ground: bool) -> np.ndarray:
         """(N, n) float32: -q_k I(g_k) - sum_j vehicles[k, j] I(s_j), each vehicle's onset's normal flow.
@@ -348,20 +355,10 @@ class PointInfluence:
                                              np.asarray(sources, dtype=float) - self.origin,
                                              np.ascontiguousarray(vehicles, dtype=float), mirror_goals, ground,
                                              *self.kernel_arrays)
-        n, m = len(goals), len(sources)
-        sets = [goals] + ([ground_images(goals)] if mirror_goals else [])
-        if vehicles is not None:
-            sets += [sources] + ([ground_images(sources)] if ground else [])
-        unit = self(np.concatenate(sets))
-        rhs = unit[:n]
-        if mirror_goals:
-            rhs += unit[n:2 * n]
+        rhs = self.with_images(goals, mirror_goals)
         rhs *= (-np.asarray(strengths)).astype(SINGLE)[:, None]
         if vehicles is not None:
-            influence = unit[(2 if mirror_goals else 1) * n:]
-            if ground:
-                influence = np.add(influence[:m], influence[m:], out=influence[:m])
-            rhs -= vehicles.astype(SINGLE, copy=False) @ influence
+            rhs -= vehicles.astype(SINGLE, copy=False) @ self.with_images(sources, ground)
         return rhs
 
 

@@ -426,12 +426,18 @@ def box_distance(points, boxes):
     out = np.empty((len(points), len(boxes)))
     for i in range(len(points)):
         for b in range(len(boxes)):
-            total = 0.0
-            for d in range(3):
-                gap = max(boxes[b, 0, d] - points[i, d], points[i, d] - boxes[b, 1, d], 0.0)
-                total += gap * gap
-            out[i, b] = math.sqrt(total)
+            out[i, b] = _to_box(points[i], boxes[b])
     return out
+
+
+@numba.njit(**_JIT)
+def _to_box(point, box):
+    """Distance from point (3,) to the box (2, 3) (low, high), 0 inside, m."""
+    total = 0.0
+    for d in range(3):
+        gap = max(box[0, d] - point[d], point[d] - box[1, d], 0.0)
+        total += gap * gap
+    return math.sqrt(total)
 
 
 
@@ -448,11 +454,7 @@ def near_bodies(points, boxes, normals, offsets, starts, reach):
     for i in range(m):
         x0, x1, x2 = points[i, 0], points[i, 1], points[i, 2]
         for b in range(count):
-            total = 0.0
-            for d in range(3):
-                gap = max(boxes[b, 0, d] - points[i, d], points[i, d] - boxes[b, 1, d], 0.0)
-                total += gap * gap
-            if math.sqrt(total) >= reach:
+            if _to_box(points[i], boxes[b]) >= reach:
                 continue
             end = starts[b + 1] if b + 1 < count else len(offsets)
             height = -np.inf
