@@ -1,0 +1,390 @@
+"""A threaded NatNet client keeping the latest ENU pose of every rigid body."""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import selectors
+import socket
+import sys
+import threading
+import time
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Sequence
+
+import numpy as np
+
+from .decode import decode_frame_of_data, decode_header, decode_model_definitions, decode_server_info
+from .encode import encode_connect, encode_request, encoder_version
+from .frames import check_up_axis, motive_to_enu, yaw_from_quaternion
+from .messages import (DEFAULT_COMMAND_PORT, DEFAULT_DATA_PORT, DEFAULT_MULTICAST_GROUP, FrameOfData, MessageId,
+                       ModelDefinitions, NatNetDecodeError, NatNetVersion, ServerInfo, checked_version)
+from .udp import (DECODE_ERROR_LOG_EVERY, JOIN_TIMEOUT_S, MAX_DATAGRAM, POLL_S, describe_stream, send_datagram,
+                  udp_socket)
+
+if TYPE_CHECKING:
+    from pgflow_cli.scenario import Mocap
+
+log = logging.getLogger(__name__)
+
+#: Packets handled per socket before the loop looks at its clock again.
+_MAX_DRAIN = 256
+
+
+@dataclass(frozen=True, eq=False)
+class RigidBodyPose:
+    """The latest valid sample of one rigid body, in ENU.
+
+    position_enu : (3,) m, NaN until a tracked sample arrives.
+    quaternion_enu : (4,) (qx, qy, qz, qw).
+    yaw_rad : ENU yaw of quaternion_enu.
+    tracking_valid : whether the most recent frame that held the body had it
+        tracked; an untracked frame does not move the pose.
+    frame : Motive frame number of the latest valid sample; frames : how many
+        valid samples arrived; received_monotonic : ``time.monotonic()`` of the
+        latest valid sample (NaN if none); rate_hz : valid samples per second
+        over the client's rate window.
+    """
+
+    id: int
+    name: str
+    position_enu: np.ndarray
+    quaternion_enu: np.ndarray
+    yaw_rad: float
+    mean_error: float
+    tracking_valid: bool
+    frame: int
+    frames: int
+    received_monotonic: float
+    rate_hz: float
+
+
+@dataclass(frozen=True)
+class ClientStats:
+    """Counters of a :class:`NatNetClient` (rates over its rate window)."""
+
+    frames_received: int
+    frames_without_version: int
+    decode_errors: int
+    last_frame_number: int | None
+    last_frame_monotonic: float
+    frame_rate_hz: float
+
+
+class _RateWindow:
+    """Receive times within the last ``window_s``, and the rate they imply."""
+
+    def __init__(self, window_s: float):
+        self.window_s = window_s
+        self.times: collections.deque[float] = collections.deque()
+
+    def add(self, t: float) -> None:
+        self.times.append(t)
+        self.prune(t)
+
+    def prune(self, now: float) -> None:
+        while self.times and now - self.times[0] > self.window_s:
+            self.times.popleft()
+
+    def rate_hz(self, now: float) -> float:
+        self.prune(now)
+        if len(self.times) < 2 or self.times[-1] <= self.times[0]:
+            return 0.0
+        return (len(self.times) - 1) / (self.times[-1] - self.times[0])
+
+
+class _BodyTrack:
+    __slots__ = ("pose", "rate")
+
+    def __init__(self, pose: RigidBodyPose, window_s: float):
+        self.pose = pose
+        self.rate = _RateWindow(window_s)
+
+
+class NatNetClient:
+    """Threaded NatNet receiver keeping the latest ENU pose of every rigid body.
+
+    Unicast (``multicast=False``): one command socket bound to ``(local, 0)``
+    sends CONNECT to ``(server, command_port)`` and keep-alives every
+    ``keepalive_interval_s``; Motive streams frames back to that endpoint.
+    Multicast: CONNECT and REQUEST_MODELDEF still go out of the command socket
+    (to learn the NatNet version and body names); frames arrive on a socket
+    bound to ``(group, data_port)`` that joined ``group`` on the interface
+    ``local``.  Frames are decoded once SERVERINFO gave the version, unless
+    ``natnet_version`` forces one.  A bad packet is counted and logged; it
+    never stops the receiver.  Starts on construction; ``close()`` stops it.
+    """
+
+    def __init__(self, server: str, *, local: str = "0.0.0.0", multicast: bool = True,
+                 group: str = DEFAULT_MULTICAST_GROUP, command_port: int = DEFAULT_COMMAND_PORT,
+                 data_port: int = DEFAULT_DATA_PORT, up_axis: str = "y",
+                 natnet_version: Sequence[int] | None = None, keepalive_interval_s: float = 1.0,
+                 rate_window_s: float = 1.0, client_name: str = "pgflow"):
+        check_up_axis(up_axis)
+        self._server = (server, int(command_port))
+        self._multicast = bool(multicast)
+        self._up_axis = up_axis
+        self._forced_version = encoder_version(natnet_version) if natnet_version is not None else None
+        self._keepalive_interval_s = keepalive_interval_s
+        self._rate_window_s = rate_window_s
+        self._client_name = client_name
+        self._lock = threading.Lock()
+        self._frame_arrived = threading.Condition(self._lock)
+        self._stop = threading.Event()
+        self._server_info: ServerInfo | None = None
+        self._model: ModelDefinitions | None = None
+        self._names: dict[int, str] = {}
+        self._tracks: dict[int, _BodyTrack] = {}
+        self._frame_rate = _RateWindow(rate_window_s)
+        self._frames_received = 0
+        self._frames_without_version = 0
+        self._decode_errors = 0
+        self._last_frame_number: int | None = None
+        self._last_frame_monotonic = math.nan
+        self._model_wanted = True
+        self._sockets: list[socket.socket] = []
+        try:
+            self._command = udp_socket()
+            self._sockets.append(self._command)
+            self._command.bind((local, 0))
+            self._command.setblocking(False)
+            self._data: socket.socket | None = None
+            if self._multicast:
+                self._data = udp_socket()
+                self._sockets.append(self._data)
+                self._data.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                # Linux delivers multicast by destination address, so bind the group
+                # itself; Windows cannot bind a group address and takes the interface.
+                self._data.bind((local if sys.platform == "win32" else group, int(data_port)))
+                self._data.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
+                                      socket.inet_aton(group) + socket.inet_aton(local))
+                self._data.setblocking(False)
+        except OSError:
+            self._close_sockets()
+            raise
+        self._local_address = self._command.getsockname()
+        self._thread = threading.Thread(target=self._run, name="natnet-client", daemon=True)
+        self._thread.start()
+        log.info("NatNet client for %s:%d on %s:%d (%s)", server, command_port, *self._local_address,
+                 describe_stream(multicast, group, data_port))
+
+    @classmethod
+    def from_mocap(cls, mocap: Mocap, **overrides) -> NatNetClient:
+        """A client for a scenario's ``arena.mocap`` block (keywords override it)."""
+        settings = dict(server=mocap.server, local=mocap.local, multicast=mocap.multicast, group=mocap.group,
+                        command_port=mocap.command_port, data_port=mocap.data_port, up_axis=mocap.up_axis)
+        settings.update(overrides)
+        return cls(**settings)
+
+    # -- public
+    @property
+    def local_address(self) -> tuple[str, int]:
+        """The command socket's endpoint (where unicast frames arrive)."""
+        return self._local_address
+
+    @property
+    def running(self) -> bool:
+        return self._thread.is_alive()
+
+    @property
+    def server_info(self) -> ServerInfo | None:
+        with self._lock:
+            return self._server_info
+
+    @property
+    def model(self) -> ModelDefinitions | None:
+        with self._lock:
+            return self._model
+
+    @property
+    def natnet_version(self) -> NatNetVersion | None:
+        """The version frames are decoded with (forced, or from SERVERINFO)."""
+        with self._lock:
+            return self._decode_version()
+
+    def stats(self) -> ClientStats:
+        with self._lock:
+            return ClientStats(self._frames_received, self._frames_without_version, self._decode_errors,
+                               self._last_frame_number, self._last_frame_monotonic,
+                               self._frame_rate.rate_hz(time.monotonic()))
+
+    def latest(self) -> dict[int, RigidBodyPose]:
+        """Rigid body id -> its latest pose, names and rates as of now."""
+        now = time.monotonic()
+        with self._lock:
+            return {body_id: replace(track.pose, name=self._names.get(body_id, track.pose.name),
+                                     rate_hz=track.rate.rate_hz(now))
+                    for body_id, track in self._tracks.items()}
+
+    def wait_for_server_info(self, timeout_s: float) -> ServerInfo | None:
+        """Block until SERVERINFO arrived (or timeout); returns it or None."""
+        deadline = time.monotonic() + timeout_s
+        with self._frame_arrived:
+            while self._server_info is None and not self._stop.is_set():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._frame_arrived.wait(left)
+            return self._server_info
+
+    def wait_for_frames(self, count: int, timeout_s: float) -> bool:
+        """Block until ``count`` more frames were decoded; False on timeout."""
+        deadline = time.monotonic() + timeout_s
+        with self._frame_arrived:
+            target = self._frames_received + count
+            while self._frames_received < target and not self._stop.is_set():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._frame_arrived.wait(left)
+            return self._frames_received >= target
+
+    def close(self) -> None:
+        """Stop the receiver thread and close the sockets (idempotent)."""
+        if not self._stop.is_set():
+            self._stop.set()
+            if self._server_info is not None and not self._multicast:
+                send_datagram(self._command, encode_request(MessageId.DISCONNECT), self._server)
+        with self._frame_arrived:
+            self._frame_arrived.notify_all()
+        if self._thread is not threading.current_thread():
+            self._thread.join(JOIN_TIMEOUT_S)
+        self._close_sockets()
+
+    def __enter__(self) -> NatNetClient:
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    # -- internals
+    def _close_sockets(self) -> None:
+        for sock in self._sockets:
+            sock.close()
+
+    def _decode_version(self) -> NatNetVersion | None:
+        if self._forced_version is not None:
+            return self._forced_version
+        return self._server_info.version if self._server_info is not None else None
+
+    def _run(self) -> None:
+        selector = selectors.DefaultSelector()
+        for sock in self._sockets:
+            selector.register(sock, selectors.EVENT_READ)
+        next_periodic = 0.0
+        try:
+            while not self._stop.is_set():
+                now = time.monotonic()
+                if now >= next_periodic:
+                    self._send_periodic()
+                    next_periodic = now + self._keepalive_interval_s
+                for key, _ in selector.select(min(POLL_S, max(0.0, next_periodic - now))):
+                    self._drain(key.fileobj)
+        finally:
+            selector.close()
+
+    def _send_periodic(self) -> None:
+        with self._lock:
+            connected = self._server_info is not None
+            want_model = self._model_wanted
+        if not connected:
+            send_datagram(self._command, encode_connect(self._client_name), self._server)
+            return
+        if not self._multicast:
+            send_datagram(self._command, encode_request(MessageId.KEEPALIVE), self._server)
+        if want_model:
+            send_datagram(self._command, encode_request(MessageId.REQUEST_MODELDEF), self._server)
+
+    def _drain(self, sock: socket.socket) -> None:
+        for _ in range(_MAX_DRAIN):
+            try:
+                packet = sock.recv(MAX_DATAGRAM)
+            except BlockingIOError:
+                return
+            except OSError as exc:
+                # e.g. ECONNREFUSED from an ICMP reply while the server is not up yet.
+                log.debug("client socket: %s", exc)
+                return
+            try:
+                self._handle(packet, time.monotonic())
+            except NatNetDecodeError as exc:
+                with self._lock:
+                    self._decode_errors += 1
+                    errors = self._decode_errors
+                if errors % DECODE_ERROR_LOG_EVERY == 1:
+                    log.warning("NatNet decode error (%d so far): %s", errors, exc)
+            except Exception:
+                with self._lock:
+                    self._decode_errors += 1
+                log.exception("NatNet client: failed to handle a packet")
+
+    def _handle(self, packet: bytes, now: float) -> None:
+        message_id, payload = decode_header(packet)
+        if message_id == MessageId.FRAMEOFDATA:
+            with self._lock:
+                version = self._decode_version()
+                if version is None:
+                    self._frames_without_version += 1
+                    return
+            self._on_frame(decode_frame_of_data(payload, version), now)
+        elif message_id == MessageId.SERVERINFO:
+            info = decode_server_info(payload)
+            checked_version(info.version, "SERVERINFO")
+            with self._frame_arrived:
+                first = self._server_info is None
+                self._server_info = info
+                self._frame_arrived.notify_all()
+            if first:
+                log.info("NatNet server %s %s streams NatNet %s", info.app_name,
+                         ".".join(map(str, info.app_version)), ".".join(map(str, info.natnet_version)))
+                send_datagram(self._command, encode_request(MessageId.REQUEST_MODELDEF), self._server)
+        elif message_id == MessageId.MODELDEF:
+            with self._lock:
+                version = self._decode_version()
+            if version is None:
+                return
+            model = decode_model_definitions(payload, version)
+            with self._lock:
+                self._model = model
+                self._names = model.rigid_body_names()
+                self._model_wanted = False
+        else:
+            log.debug("NatNet client: ignoring message %d (%d bytes)", message_id, len(payload))
+
+    def _on_frame(self, frame: FrameOfData, now: float) -> None:
+        bodies = frame.rigid_bodies
+        if bodies:
+            positions, quaternions = motive_to_enu([b.position for b in bodies], [b.quaternion for b in bodies],
+                                                   self._up_axis)
+            yaws = yaw_from_quaternion(quaternions)
+            # Poses hand out views of these arrays: make them read-only so no caller can alter another's.
+            positions.setflags(write=False)
+            quaternions.setflags(write=False)
+        with self._frame_arrived:
+            self._frames_received += 1
+            self._last_frame_number = frame.frame_number
+            self._last_frame_monotonic = now
+            self._frame_rate.add(now)
+            if frame.tracked_models_changed:
+                self._model_wanted = True
+            for index, body in enumerate(bodies):
+                track = self._tracks.get(body.id)
+                if body.tracking_valid:
+                    frames = track.pose.frames + 1 if track is not None else 1
+                    pose = RigidBodyPose(body.id, self._names.get(body.id, ""), positions[index], quaternions[index],
+                                         float(yaws[index]), body.mean_error, True, frame.frame_number, frames,
+                                         now, 0.0)
+                elif track is not None:
+                    pose = replace(track.pose, tracking_valid=False)
+                else:
+                    pose = RigidBodyPose(body.id, self._names.get(body.id, ""), np.full(3, np.nan),
+                                         np.full(4, np.nan), math.nan, body.mean_error, False, frame.frame_number,
+                                         0, math.nan, 0.0)
+                if track is None:
+                    track = self._tracks[body.id] = _BodyTrack(pose, self._rate_window_s)
+                else:
+                    track.pose = pose
+                if body.tracking_valid:
+                    track.rate.add(now)
+            self._frame_arrived.notify_all()
