@@ -156,7 +156,6 @@ class FleetTiming:
     tries: int = 3                   # command / read tries per blocking call
     takeoff_timeout_s: float = 10.0  # a Tello answers `takeoff` only once it hovers, seconds later
     takeoff_tries: int = 1           # a flying Tello answers a repeated takeoff with an error
-    land_timeout_s: float = 10.0     # `land` is answered on touchdown
     state_timeout_s: float = 1.0     # wait for the first state packet after `command`
     poll_s: float = 0.002            # how often a waiting thread looks at its reply queue
     join_margin_s: float = 0.5       # extra wait for a worker beyond its own bound
@@ -253,7 +252,7 @@ class _Member:
 class TelloFleet:
     """All the Tellos of one flight, driven from one process.
 
-    Blocking calls (:meth:`connect`, :meth:`battery`, :meth:`takeoff`, :meth:`land`) run one
+    Blocking calls (:meth:`connect`, :meth:`battery`, :meth:`takeoff`) run one
     thread per drone, each bounded by its tries and timeouts, and raise
     :class:`TelloUnreachable` / :class:`TelloRefused` naming the drones that failed.
     :meth:`send_rc`, :meth:`send_velocity`, :meth:`land_all` and :meth:`emergency_all`
@@ -373,15 +372,6 @@ class TelloFleet:
 
         self._grounded[:] = False
         self._on_all("takeoff", one, self.timing.takeoff_timeout_s * self.timing.takeoff_tries)
-
-    def land(self) -> None:
-        """Land every drone and wait for each touchdown reply (bounded)."""
-        def one(m: _Member) -> None:
-            self._expect_ok(m, "land", self.timing.land_timeout_s, 1)
-
-        with self._send_lock:
-            self._grounded[:] = True
-        self._on_all("land", one, self.timing.land_timeout_s)
 
     # ---------------------------------------------------------- non-blocking calls
 

@@ -16,7 +16,7 @@ from pgflow_cli.tello import (FleetTiming, TelloError, TelloFleet, TelloRefused,
 
 FAST = FakeTelloParams(takeoff_s=0.3, land_speed_mps=3.0)
 QUICK = TelloDynamics(tau_s=0.1, max_speed_mps=1.0, max_accel_mps2=10.0)   # settles in 0.6 s
-TIMING = FleetTiming(takeoff_timeout_s=3.0, land_timeout_s=3.0, state_timeout_s=1.0)
+TIMING = FleetTiming(takeoff_timeout_s=3.0, state_timeout_s=1.0)
 
 
 # ------------------------------------------------------------------ rc mapping
