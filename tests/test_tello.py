@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from pgflow_cli.arena import FakeTello, FakeTelloFaults, FakeTelloParams
+from pgflow_cli.rc import enu_velocity_to_rc
 from pgflow_cli.scenario import Drone, TelloLink
 from pgflow_cli.sim import TelloDynamics
-from pgflow_cli.tello import (FleetTiming, TelloError, TelloFleet, TelloRefused, TelloUnreachable,
-                              enu_velocity_to_rc)
+from pgflow_cli.tello import FleetTiming, TelloError, TelloFleet, TelloRefused, TelloUnreachable
 
 FAST = FakeTelloParams(takeoff_s=0.3, land_speed_mps=3.0)
 QUICK = TelloDynamics(tau_s=0.1, max_speed_mps=1.0, max_accel_mps2=10.0)   # settles in 0.6 s
