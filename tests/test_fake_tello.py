@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from djitellopy.tello import Tello
 
-from pgflow_cli.arena import FakeTello, FakeTelloFaults, FakeTelloParams, tello_state_string
+from pgflow_cli.fake_tello import FakeTello, FakeTelloFaults, FakeTelloParams, tello_state_string
 from pgflow_cli.scenario import SimConfig
 from pgflow_cli.sim import TelloDynamics
 

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from pgflow_cli.arena import FakeTello, FakeTelloFaults, FakeTelloParams
+from pgflow_cli.fake_tello import FakeTello, FakeTelloFaults, FakeTelloParams
 from pgflow_cli.rc import enu_velocity_to_rc
 from pgflow_cli.scenario import Drone, TelloLink
 from pgflow_cli.sim import TelloDynamics

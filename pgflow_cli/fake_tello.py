@@ -1,0 +1,404 @@
+"""A simulated Tello EDU that speaks the Tello SDK over real UDP, for tests and the virtual arena.
+
+:class:`FakeTello` listens on ``<ip>:8889`` (a 127.0.0.x address), answers the SDK
+text protocol like a Tello EDU, integrates rc sticks into a simulated drone and
+streams its state string to the client at ~10 Hz.  Its pose (ENU position, yaw)
+is readable from any thread, so the arena can publish it as mocap.
+
+Flying, it moves by the simulator's model (``TelloDynamics``: first-order
+velocity lag, speed and acceleration limits, ``SimConfig`` defaults) or any other
+:class:`VelocityModel`; take-off, landing and an emergency fall are scripted here.
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+import math
+import select
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from pgflow_cli.scenario import SimConfig
+from pgflow_cli.sim import TelloDynamics
+from pgflow_cli.rc import RC_LIMIT
+
+log = logging.getLogger(__name__)
+
+TELLO_COMMAND_PORT = 8889   # Tello SDK: the drone listens for commands here
+TELLO_STATE_PORT = 8890     # Tello SDK: state goes to this port of the client until `port` changes it
+GRAVITY_MPS2 = 9.81
+TOF_MIN_CM = 10             # a Tello's time-of-flight sensor reads 10 cm on the ground
+_RECV_BYTES = 2048
+
+
+# ------------------------------------------------------------------------ dynamics
+
+class VelocityModel(Protocol):
+    """A drone following velocity commands: one fixed step of its dynamics."""
+
+    def step(self, position: np.ndarray, velocity: np.ndarray, command: np.ndarray,
+             dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """position, velocity, command : (..., 3) ENU m, m/s; returns the new (position, velocity)."""
+        ...
+
+
+# ------------------------------------------------------------------ configuration
+
+@dataclass(frozen=True)
+class FakeTelloParams:
+    """How the simulated Tello behaves (real-Tello-like defaults)."""
+
+    takeoff_height_m: float = 0.9          # a Tello climbs to ~0.8-1 m on takeoff
+    takeoff_s: float = 2.0                 # ... in about 2 s, then answers ok
+    land_speed_mps: float = SimConfig.model_fields["land_speed_mps"].default
+    idle_land_s: float = 15.0              # Tello SDK: lands after 15 s without a command
+    rc_per_mps: float = 100.0              # the fake's own rc -> m/s (the real mapping is undocumented)
+    yaw_rate_dps: float = 100.0            # yaw rate at rc d = 100 (a guess; SDK undocumented)
+    battery_pct: float = 87.0
+    battery_drain_pct_per_s: float = 0.13  # ~13 min of flight on a full Tello battery
+    state_rate_hz: float = 10.0            # a Tello streams state at ~10 Hz
+    physics_rate_hz: float = 100.0         # integration steps of the simulated drone per second
+    temperature_c: tuple[int, int] = (60, 62)   # templ, temph in the state string
+
+
+@dataclass(frozen=True)
+class FakeTelloFaults:
+    """Failure injection.
+
+    silent: never answers and never streams state (a drone that is off);
+    error_on: command words (``"takeoff"``, ``"battery?"``, ...) answered ``error``;
+    loss: fraction of datagrams lost, independently for commands in, replies out and
+    state out (three generators seeded from ``seed``); reply_delay_s: replies are late.
+    """
+
+    silent: bool = False
+    error_on: frozenset[str] = field(default_factory=frozenset)
+    loss: float = 0.0
+    reply_delay_s: float = 0.0
+    seed: int = 0
+
+
+# ---------------------------------------------------------------- state string
+
+def tello_state_string(*, yaw_deg: float, velocity_frd_mps: np.ndarray, height_cm: float,
+                       tof_cm: float, battery_pct: float, baro_m: float, motor_time_s: float,
+                       temperature_c: tuple[int, int], accel_frd_mg: np.ndarray) -> str:
+    """A Tello state line (SDK format, no mission-pad fields), ending in ``\\r\\n``.
+
+    yaw_deg: clockwise from the start heading; velocity_frd_mps: (3,) forward, right,
+    down, m/s (sent as dm/s); accel_frd_mg: (3,) in thousandths of g.
+    """
+    vgx, vgy, vgz = (int(round(v * 10)) for v in velocity_frd_mps)
+    agx, agy, agz = (float(a) for a in accel_frd_mg)
+    return (f"pitch:0;roll:0;yaw:{int(round(yaw_deg))};vgx:{vgx};vgy:{vgy};vgz:{vgz};"
+            f"templ:{temperature_c[0]};temph:{temperature_c[1]};tof:{int(round(tof_cm))};"
+            f"h:{int(round(height_cm))};bat:{int(round(battery_pct))};baro:{baro_m:.2f};"
+            f"time:{int(motor_time_s)};agx:{agx:.2f};agy:{agy:.2f};agz:{agz:.2f};\r\n")
+
+
+# ---------------------------------------------------------------------- the fake
+
+LANDED, TAKING_OFF, FLYING, LANDING, FALLING = "landed", "taking_off", "flying", "landing", "falling"
+
+
+class FakeTello:
+    """A simulated Tello EDU on ``ip:port`` (UDP), started on construction.
+
+    It starts landed at ``position`` (ENU m; its z is the floor) heading ``yaw_deg``
+    (CCW from east).  Protocol: ``command`` -> ok (SDK mode; before it nothing else is
+    answered), ``port <state> <video>`` -> ok, ``battery?`` -> percent, ``takeoff`` -> ok
+    once it hovers at ``takeoff_height_m``, ``land`` -> ok on touchdown, ``emergency`` ->
+    ok, motors off (it falls), ``stop`` / ``keepalive`` -> ok, ``rc a b c d`` -> no reply,
+    flown until the next rc; anything else -> ``unknown command: ...``.  Any command
+    except a ``?`` read resets the idle timer; airborne and idle for ``idle_land_s`` it
+    lands by itself.  State goes to the client's IP on the state port at ``state_rate_hz``
+    after ``command``.
+    """
+
+    def __init__(self, ip: str, position: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 yaw_deg: float = 0.0, *, port: int = TELLO_COMMAND_PORT,
+                 params: FakeTelloParams = FakeTelloParams(),
+                 faults: FakeTelloFaults = FakeTelloFaults(),
+                 dynamics: VelocityModel | None = None):
+        """``dynamics`` defaults to the simulator's Tello model with ``SimConfig`` defaults."""
+        self.ip, self.port = ip, port
+        self.params, self.faults = params, faults
+        self.dynamics: VelocityModel = (dynamics if dynamics is not None
+                                        else TelloDynamics.from_sim_config(SimConfig()))
+        self.ground_z = float(position[2])
+        self._lock = threading.Lock()
+        self._position = np.array(position, dtype=float)
+        self._velocity = np.zeros(3)
+        self._yaw = math.radians(yaw_deg)
+        self._yaw0 = self._yaw
+        self._mode = LANDED
+        self._rc = np.zeros(4, dtype=np.int64)
+        self._battery = float(params.battery_pct)
+        self._motor_time_s = 0.0
+        self._sdk = False
+        self._client: tuple[str, int] | None = None
+        self._state_port = TELLO_STATE_PORT
+        self._last_command_t = time.monotonic()
+        self._maneuver_reply: tuple[str, int] | None = None   # where to send ok when takeoff/land ends
+        self._counts: dict[str, int] = {}
+        self._replies: list[tuple[float, int, bytes, tuple[str, int]]] = []
+        self._reply_seq = 0
+        rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(faults.seed).spawn(3)]
+        self._rng_in, self._rng_out, self._rng_state = rngs
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self._sock.bind((ip, port))
+        except OSError:
+            self._sock.close()
+            raise
+        self._sock.setblocking(False)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"fake-tello-{ip}", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------ what tests read
+
+    def pose(self) -> tuple[np.ndarray, float]:
+        """(position (3,) ENU m, yaw rad CCW from east), consistent with each other."""
+        with self._lock:
+            return self._position.copy(), self._yaw
+
+    def velocity(self) -> np.ndarray:
+        """(3,) ENU velocity, m/s."""
+        with self._lock:
+            return self._velocity.copy()
+
+    @property
+    def mode(self) -> str:
+        """One of landed, taking_off, flying, landing, falling."""
+        with self._lock:
+            return self._mode
+
+    @property
+    def battery_pct(self) -> float:
+        with self._lock:
+            return self._battery
+
+    @property
+    def rc(self) -> np.ndarray:
+        """(4,) the rc sticks being flown (right, forward, up, yaw clockwise)."""
+        with self._lock:
+            return self._rc.copy()
+
+    def received(self) -> dict[str, int]:
+        """How many datagrams of each command word arrived (after injected loss)."""
+        with self._lock:
+            return dict(self._counts)
+
+    def displace(self, offset_m: tuple[float, float, float]) -> None:
+        """Push the drone by ``offset_m`` (ENU m): a gust, or a hand, for geofence tests."""
+        with self._lock:
+            self._position = self._position + np.asarray(offset_m, dtype=float)
+
+    # --------------------------------------------------------------- life cycle
+
+    def close(self) -> None:
+        """Stop the thread and release the socket (idempotent)."""
+        self._stop.set()
+        if self._thread.is_alive() and threading.current_thread() is not self._thread:
+            self._thread.join()
+        self._sock.close()
+
+    def __enter__(self) -> "FakeTello":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ the loop
+
+    def _run(self) -> None:
+        dt = 1.0 / self.params.physics_rate_hz
+        state_dt = 1.0 / self.params.state_rate_hz
+        next_step = next_state = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            wake = min(next_step, next_state, self._replies[0][0] if self._replies else math.inf)
+            readable, _, _ = select.select([self._sock], [], [], max(0.0, min(wake - now, dt)))
+            if readable:
+                self._drain()
+            now = time.monotonic()
+            if now - next_step > 1.0:
+                next_step = now           # the process stalled: do not replay the gap step by step
+            while next_step <= now:
+                self._advance(dt, next_step)
+                next_step += dt
+            self._send_due_replies(now)
+            if now >= next_state:
+                self._send_state()
+                next_state = max(next_state + state_dt, now)
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                data, addr = self._sock.recvfrom(_RECV_BYTES)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            if self.faults.silent or self._rng_in.random() < self.faults.loss:
+                continue
+            self._handle(data.decode("utf-8", errors="replace").strip(), addr)
+
+    def _reply(self, text: str, addr: tuple[str, int]) -> None:
+        due = time.monotonic() + self.faults.reply_delay_s
+        self._reply_seq += 1
+        heapq.heappush(self._replies, (due, self._reply_seq, text.encode(), addr))
+
+    def _send_due_replies(self, now: float) -> None:
+        while self._replies and self._replies[0][0] <= now:
+            _, _, data, addr = heapq.heappop(self._replies)
+            if self._rng_out.random() < self.faults.loss:
+                continue
+            self._sendto(data, addr)
+
+    def _sendto(self, data: bytes, addr: tuple[str, int]) -> None:
+        try:
+            self._sock.sendto(data, addr)
+        except OSError as exc:
+            log.debug("fake Tello %s: send to %s failed: %s", self.ip, addr, exc)
+
+    def _handle(self, text: str, addr: tuple[str, int]) -> None:
+        words = text.split()
+        if not words:
+            return
+        word = words[0].lower()
+        with self._lock:
+            self._counts[word] = self._counts.get(word, 0) + 1
+            if word != "command" and not self._sdk:
+                return
+            if not word.endswith("?"):
+                self._last_command_t = time.monotonic()
+            if word == "rc":
+                self._set_rc(words[1:])
+                return
+            if word in self.faults.error_on:
+                self._reply("error", addr)
+                return
+            reply = self._execute(word, words[1:], addr)
+        if reply is not None:
+            self._reply(reply, addr)
+
+    def _set_rc(self, args: list[str]) -> None:
+        try:
+            sticks = [int(a) for a in args]
+        except ValueError:
+            return
+        if len(sticks) == 4:
+            self._rc = np.clip(np.array(sticks, dtype=np.int64), -RC_LIMIT, RC_LIMIT)
+
+    def _execute(self, word: str, args: list[str], addr: tuple[str, int]) -> str | None:
+        """Run one SDK command (lock held); returns the immediate reply, None if deferred."""
+        airborne = self._mode in (TAKING_OFF, FLYING)
+        if word == "command":
+            self._sdk, self._client, self._state_port = True, addr, TELLO_STATE_PORT
+            return "ok"
+        if word == "port":
+            try:
+                self._state_port = int(args[0])
+            except (IndexError, ValueError):
+                return "error"
+            return "ok"
+        if word == "battery?":
+            return str(int(round(self._battery)))
+        if word in ("keepalive", "stop"):
+            self._rc[:] = 0
+            return "ok"
+        if word == "takeoff":
+            if self._mode != LANDED:
+                return "error"
+            self._mode, self._maneuver_reply, self._rc[:] = TAKING_OFF, addr, 0
+            return None
+        if word == "land":
+            if not airborne:
+                return "error"
+            self._mode, self._maneuver_reply = LANDING, addr
+            return None
+        if word == "emergency":
+            if self._mode != LANDED:
+                self._mode = FALLING
+            self._maneuver_reply = None
+            return "ok"
+        return f"unknown command: {' '.join([word, *args])}"
+
+    # ----------------------------------------------------------------- physics
+
+    def _advance(self, dt: float, now: float) -> None:
+        p = self.params
+        finished: tuple[str, int] | None = None
+        with self._lock:
+            if self._mode in (TAKING_OFF, FLYING) and now - self._last_command_t > p.idle_land_s:
+                log.info("fake Tello %s: no command for %.1f s, landing", self.ip, p.idle_land_s)
+                self._mode, self._maneuver_reply = LANDING, None
+            if self._mode == LANDED:
+                self._velocity[:] = 0.0
+                return
+            self._motor_time_s += dt
+            self._battery = max(0.0, self._battery - p.battery_drain_pct_per_s * dt)
+            top = self.ground_z + p.takeoff_height_m
+            if self._mode == TAKING_OFF:
+                climb = p.takeoff_height_m / p.takeoff_s
+                self._velocity[:] = (0.0, 0.0, climb)
+                self._position[2] = min(top, self._position[2] + climb * dt)
+                if self._position[2] >= top:
+                    self._mode, self._velocity[:] = FLYING, 0.0
+                    finished, self._maneuver_reply = self._maneuver_reply, None
+            elif self._mode == LANDING:
+                self._velocity[:] = (0.0, 0.0, -p.land_speed_mps)
+                self._position[2] = max(self.ground_z, self._position[2] - p.land_speed_mps * dt)
+                if self._position[2] <= self.ground_z:
+                    self._mode, self._velocity[:], self._rc[:] = LANDED, 0.0, 0
+                    finished, self._maneuver_reply = self._maneuver_reply, None
+            elif self._mode == FALLING:
+                self._velocity[:2] = 0.0
+                self._velocity[2] -= GRAVITY_MPS2 * dt
+                self._position[2] += self._velocity[2] * dt
+                if self._position[2] <= self.ground_z:
+                    self._position[2], self._mode, self._velocity[:], self._rc[:] = self.ground_z, LANDED, 0.0, 0
+            else:
+                self._fly(dt)
+        if finished is not None:
+            self._reply("ok", finished)
+
+    def _fly(self, dt: float) -> None:
+        """Integrate the rc sticks (lock held)."""
+        p = self.params
+        right, forward, up = self._rc[:3] / p.rc_per_mps
+        c, s = math.cos(self._yaw), math.sin(self._yaw)
+        command = np.array([forward * c + right * s, forward * s - right * c, up])
+        self._position, self._velocity = self.dynamics.step(self._position, self._velocity, command, dt)
+        if self._position[2] < self.ground_z:
+            self._position[2] = self.ground_z
+            self._velocity[2] = max(0.0, self._velocity[2])
+        self._yaw = float((self._yaw - math.radians(p.yaw_rate_dps) * self._rc[3] / RC_LIMIT * dt
+                           + math.pi) % (2 * math.pi) - math.pi)
+
+    def _send_state(self) -> None:
+        with self._lock:
+            if not self._sdk or self._client is None or self.faults.silent:
+                return
+            c, s = math.cos(self._yaw), math.sin(self._yaw)
+            v = self._velocity
+            frd = np.array([v[0] * c + v[1] * s, v[0] * s - v[1] * c, -v[2]])
+            height_cm = 100.0 * (self._position[2] - self.ground_z)
+            yaw_cw_deg = -math.degrees((self._yaw - self._yaw0 + math.pi) % (2 * math.pi) - math.pi)
+            text = tello_state_string(
+                yaw_deg=yaw_cw_deg, velocity_frd_mps=frd, height_cm=height_cm,
+                tof_cm=max(TOF_MIN_CM, height_cm), battery_pct=self._battery,
+                baro_m=self._position[2], motor_time_s=self._motor_time_s,
+                temperature_c=self.params.temperature_c,
+                accel_frd_mg=np.array([0.0, 0.0, -1000.0]))
+            dest = (self._client[0], self._state_port)
+        if self._rng_state.random() >= self.faults.loss:
+            self._sendto(text.encode("ascii"), dest)
