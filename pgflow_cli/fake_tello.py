@@ -8,6 +8,8 @@ is readable from any thread, so the arena can publish it as mocap.
 Flying, it moves by the simulator's model (``TelloDynamics``: first-order
 velocity lag, speed and acceleration limits, ``SimConfig`` defaults) or any other
 :class:`VelocityModel`; take-off, landing and an emergency fall are scripted here.
+Its rc sticks and state velocities turn by the link's own rotation
+(:func:`pgflow_cli.rc.body_velocity` and its inverse), so the two cannot disagree on the axes.
 """
 
 from __future__ import annotations
@@ -24,9 +26,9 @@ from typing import Protocol
 
 import numpy as np
 
+from pgflow_cli.rc import RC_LIMIT, body_velocity, enu_velocity, wrap_angle
 from pgflow_cli.scenario import SimConfig
 from pgflow_cli.sim import TelloDynamics
-from pgflow_cli.rc import RC_LIMIT
 
 log = logging.getLogger(__name__)
 
@@ -374,25 +376,21 @@ class FakeTello:
     def _fly(self, dt: float) -> None:
         """Integrate the rc sticks (lock held)."""
         p = self.params
-        right, forward, up = self._rc[:3] / p.rc_per_mps
-        c, s = math.cos(self._yaw), math.sin(self._yaw)
-        command = np.array([forward * c + right * s, forward * s - right * c, up])
+        command = enu_velocity(self._rc[:3] / p.rc_per_mps, self._yaw)[0]
         self._position, self._velocity = self.dynamics.step(self._position, self._velocity, command, dt)
         if self._position[2] < self.ground_z:
             self._position[2] = self.ground_z
             self._velocity[2] = max(0.0, self._velocity[2])
-        self._yaw = float((self._yaw - math.radians(p.yaw_rate_dps) * self._rc[3] / RC_LIMIT * dt
-                           + math.pi) % (2 * math.pi) - math.pi)
+        self._yaw = float(wrap_angle(self._yaw - math.radians(p.yaw_rate_dps) * self._rc[3] / RC_LIMIT * dt))
 
     def _send_state(self) -> None:
         with self._lock:
             if not self._sdk or self._client is None or self.faults.silent:
                 return
-            c, s = math.cos(self._yaw), math.sin(self._yaw)
-            v = self._velocity
-            frd = np.array([v[0] * c + v[1] * s, v[0] * s - v[1] * c, -v[2]])
+            right, forward, up = body_velocity(self._velocity, self._yaw)[0]
+            frd = np.array([forward, right, -up])
             height_cm = 100.0 * (self._position[2] - self.ground_z)
-            yaw_cw_deg = -math.degrees((self._yaw - self._yaw0 + math.pi) % (2 * math.pi) - math.pi)
+            yaw_cw_deg = -math.degrees(wrap_angle(self._yaw - self._yaw0))
             text = tello_state_string(
                 yaw_deg=yaw_cw_deg, velocity_frd_mps=frd, height_cm=height_cm,
                 tof_cm=max(TOF_MIN_CM, height_cm), battery_pct=self._battery,

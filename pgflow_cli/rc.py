@@ -5,7 +5,8 @@ b = forward, c = up, d = yaw rate clockwise seen from above.  The mocap yaw
 ``psi`` is the ENU heading of the body x (forward) axis, counter-clockwise from
 east, so forward = (cos psi, sin psi, 0) and right = (sin psi, -cos psi, 0).
 
-The link (:mod:`pgflow_cli.tello`) turns velocities by these functions.
+The link (:mod:`pgflow_cli.tello`) and the simulated Tello (:mod:`pgflow_cli.fake_tello`)
+both turn velocities by these functions.
 """
 
 from __future__ import annotations
@@ -26,6 +27,19 @@ def body_velocity(v_enu: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
     right = v[:, 0] * s - v[:, 1] * c
     forward = v[:, 0] * c + v[:, 1] * s
     return np.stack([right, forward, v[:, 2]], axis=1)
+
+
+def enu_velocity(v_body: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
+    """Body (right, forward, up) velocities back on the ENU axes, the inverse of :func:`body_velocity`.
+
+    v_body : (N, 3) float, m/s;  yaw_rad : (N,) float, heading of body x, CCW from east.
+    Returns (N, 3) float (east, north, up), m/s.
+    """
+    v = np.asarray(v_body, dtype=float).reshape(-1, 3)
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    east = v[:, 1] * c + v[:, 0] * s
+    north = v[:, 1] * s - v[:, 0] * c
+    return np.stack([east, north, v[:, 2]], axis=1)
 
 
 def wrap_angle(angle_rad: np.ndarray) -> np.ndarray:

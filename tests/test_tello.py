@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pgflow_cli.fake_tello import FakeTello, FakeTelloFaults, FakeTelloParams
-from pgflow_cli.rc import enu_velocity_to_rc
+from pgflow_cli.rc import body_velocity, enu_velocity, enu_velocity_to_rc
 from pgflow_cli.scenario import Drone, TelloLink
 from pgflow_cli.sim import TelloDynamics
 from pgflow_cli.tello import FleetTiming, TelloError, TelloFleet, TelloRefused, TelloUnreachable
@@ -37,6 +37,16 @@ def test_rc_at_yaw_minus_135():
     # v = (0.4, 0.2, -0.1): forward -0.42426, right -0.14142, up -0.1; x 100 and rounded
     rc = enu_velocity_to_rc([[0.4, 0.2, -0.1]], [math.radians(-135)], 100.0)
     np.testing.assert_array_equal(rc, [[-14, -42, -10, 0]])
+
+
+def test_body_velocity_and_its_inverse():
+    # yaw 0: forward is east, right is south; yaw 90: forward is north, right is east
+    body = [[0.3, 1.0, 0.5], [0.3, 1.0, 0.5]]
+    enu = enu_velocity(body, [0.0, math.pi / 2])
+    np.testing.assert_allclose(enu, [[1.0, -0.3, 0.5], [0.3, 1.0, 0.5]], atol=1e-15)
+    yaw = np.radians([-135.0, 10.0, 170.0])
+    v = np.array([[0.4, 0.2, -0.1], [-1.0, 2.0, 0.0], [0.0, 0.5, 0.25]])
+    np.testing.assert_allclose(enu_velocity(body_velocity(v, yaw), yaw), v, atol=1e-15)
 
 
 def test_rc_saturates_per_channel_and_scales_per_drone():
