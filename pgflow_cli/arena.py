@@ -164,11 +164,9 @@ class VirtualArena:
                     faults=FakeTelloFaults(silent=drone.name in faults.silent),
                     dynamics=TelloDynamics.from_sim_config(scenario.sim))
             mocap = scenario.arena.mocap
-            self.server = MotiveServer(mocap.server, self._poses,
-                                       rigid_bodies=dict(zip(self.rigid_bodies, self.names)),
-                                       natnet_version=natnet_version, command_port=mocap.command_port,
-                                       rate_hz=rate_hz, multicast=mocap.multicast, group=mocap.group,
-                                       data_port=mocap.data_port)
+            self.server = MotiveServer.from_mocap(mocap, self._poses,
+                                                  rigid_bodies=dict(zip(self.rigid_bodies, self.names)),
+                                                  natnet_version=natnet_version, rate_hz=rate_hz)
         except BaseException:
             self.close()
             raise

@@ -22,6 +22,8 @@ from .udp import (DECODE_ERROR_LOG_EVERY, JOIN_TIMEOUT_S, MAX_DATAGRAM, POLL_S, 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
 
+    from pgflow_cli.scenario import Mocap
+
 log = logging.getLogger(__name__)
 
 #: The server stamps frames with time.perf_counter_ns(), so its clock runs at 1 GHz.
@@ -101,6 +103,14 @@ class MotiveServer:
             thread.start()
         log.info("Motive-like NatNet %d.%d server on %s:%d, %s at %g Hz", *self._version, address,
                  self._command_port, describe_stream(multicast, group, data_port), rate_hz)
+
+    @classmethod
+    def from_mocap(cls, mocap: Mocap, poses: Callable[[], Iterable[PoseSample]], **overrides) -> MotiveServer:
+        """A server on the addresses of a scenario's ``arena.mocap`` block (keywords override it)."""
+        settings = dict(address=mocap.server, command_port=mocap.command_port, multicast=mocap.multicast,
+                        group=mocap.group, data_port=mocap.data_port)
+        settings.update(overrides)
+        return cls(poses=poses, **settings)
 
     # -- public
     @property
