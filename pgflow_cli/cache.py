@@ -9,7 +9,9 @@ triangles and a few config values. :func:`cached` stores it under
 so the next ``pgflow sim``, ``fly`` or ``replay`` of the same scene starts in
 milliseconds. ``key`` is normally a :func:`digest` of everything the build
 depends on; the digest always mixes in this cache's format version, the
-pgflow, numpy and Python versions, so an upgrade never reads an old entry.
+pgflow, numpy and Python versions, so an upgrade never reads an old entry;
+:func:`source_digest` digests the source of the packages a build runs, so
+an edit of that code never reads an entry its old code built.
 
 The folder is :func:`cache_dir`: ``$PGFLOW_CACHE_DIR`` if set (an empty value
 or ``off`` turns caching off), else ``$XDG_CACHE_HOME/pgflow``, else
@@ -109,6 +111,19 @@ def digest(*parts: object) -> str:
               sys.implementation.cache_tag, sys.version))
     _feed(h, parts)
     return h.hexdigest()
+
+
+def source_digest(*folders: Path) -> str:
+    """A :func:`digest` of the Python source under ``folders``: every ``.py`` file in them, at any depth.
+
+    Each file counts by its path relative to its folder's parent (``flow/kernel.py``) and its bytes, in
+    sorted order: an edit, a new, removed or renamed file, or code moved between files, gives another digest.
+    """
+    files = []
+    for folder in folders:
+        folder = Path(folder)
+        files += [(path.relative_to(folder.parent).as_posix(), path.read_bytes()) for path in folder.rglob("*.py")]
+    return digest(sorted(files))
 
 
 def _feed(h: "hashlib._Hash", part: object) -> None:

@@ -12,7 +12,7 @@ from pgflow_cli.flow import compiled
 from pgflow_cli.flow.batched import COMPILED_ROWS, CompressedInverse, PanelField, PointInfluence, compiled_kernels, \
     panel_blocks
 from pgflow_cli.flow.kernel import _kernel
-from pgflow_cli.guidance import Guidance, _command, _Onsets, _stall
+from pgflow_cli.guidance import Guidance, Onsets, command_velocity, stall_terms
 from pgflow_cli.scenario import GuidanceConfig
 
 
@@ -93,8 +93,8 @@ def test_a_kernel_that_does_not_compile_leaves_numpy(monkeypatch, scene, caplog)
 def test_the_copied_constants_are_guidance_s():
     from pgflow_cli import guidance
 
-    assert compiled._COINCIDENT_SQ == guidance._COINCIDENT_SQ
-    assert compiled._VERTICAL_SINE == guidance._VERTICAL_SINE
+    assert compiled._COINCIDENT_SQ == guidance.COINCIDENT_SQ
+    assert compiled._VERTICAL_SINE == guidance.VERTICAL_SINE
 
 
 def test_exact_velocity_is_the_kernel_for_one_pair():
@@ -176,8 +176,8 @@ def test_vehicle_onsets_are_the_pairwise_sources(monkeypatch, ground):
     x[5] = x[4]                               # coincident: no flow between them
     config = GuidanceConfig(ground=ground)
     radii = rng.uniform(0.05, 0.12, size=7)
-    expected = _numpy(monkeypatch, lambda: _Onsets(x, x + 1.0, config, radii))
-    got = _Onsets(x, x + 1.0, config, radii)
+    expected = _numpy(monkeypatch, lambda: Onsets(x, x + 1.0, config, radii))
+    got = Onsets(x, x + 1.0, config, radii)
     np.testing.assert_allclose(got.vehicles, expected.vehicles, rtol=1e-13)
     np.testing.assert_allclose(got.vehicle_flow, expected.vehicle_flow, rtol=1e-12, atol=1e-15)
     assert np.isfinite(got.vehicle_flow).all()
@@ -195,13 +195,13 @@ def test_the_command_law_halves_are_the_numpy_ones():
     flow[4] = -(goals[4] - x[4])                      # straight away from the goal
     flow[5] = 1e-3 * (goals[5] - x[5])                # weak
     args = (x, goals, flow, 0.8, 0.3, np.cos(np.radians(100.0)))
-    for got, expected in zip(compiled.stall(*args), _stall(*args)):
+    for got, expected in zip(compiled.stall(*args), stall_terms(*args)):
         np.testing.assert_allclose(got, expected, rtol=1e-14, atol=1e-15)
-    stall = _stall(*args)[2]
+    stall = stall_terms(*args)[2]
     assert stall[1] == 0.0 and stall[3] == 1.0 and stall[4] == 1.0 and 0.0 < stall[5] <= 1.0
-    distance = _stall(*args)[0]
+    distance = stall_terms(*args)[0]
     for got, expected in zip(compiled.command(x, flow, distance, 0.5, 0.4, 0.3),
-                             _command(x, flow, distance, 0.5, 0.4, 0.3)):
+                             command_velocity(x, flow, distance, 0.5, 0.4, 0.3)):
         np.testing.assert_allclose(got, expected, rtol=1e-14, atol=1e-15)
 
 

@@ -398,7 +398,7 @@ def test_the_solver_is_cached_on_disk_per_scene_and_config(tmp_path, monkeypatch
 
 @pytest.mark.parametrize("ground", [True, False])
 def test_few_vehicles_onsets_equal_the_chunked_product_form(ground, monkeypatch):
-    from pgflow_cli import guidance as guidance_module
+    from pgflow_cli.guidance import onsets
 
     rng = np.random.default_rng(11)
     x = rng.uniform([-4, -4, 0.2], [4, 4, 2.5], size=(20, 3))
@@ -407,9 +407,9 @@ def test_few_vehicles_onsets_equal_the_chunked_product_form(ground, monkeypatch)
     goals = rng.uniform([-4, -4, 0.5], [4, 4, 2.0], size=(20, 3))
     radii = rng.uniform(0.1, 0.2, size=20)
     config = GuidanceConfig(ground=ground, vehicle_strength=1.3)
-    direct = guidance_module._Onsets(x, goals, config, radii)
-    monkeypatch.setattr(guidance_module, "_DIRECT_VEHICLES", 0)
-    chunked = guidance_module._Onsets(x, goals, config, radii)
+    direct = onsets.Onsets(x, goals, config, radii)
+    monkeypatch.setattr(onsets, "DIRECT_VEHICLES", 0)
+    chunked = onsets.Onsets(x, goals, config, radii)
     np.testing.assert_allclose(direct.vehicles, chunked.vehicles, rtol=1e-12, atol=0)
     np.testing.assert_allclose(direct.vehicle_flow, chunked.vehicle_flow, rtol=1e-9,
                                atol=1e-12 * np.abs(chunked.vehicle_flow).max())

@@ -1,0 +1,102 @@
+"""The effects of setting guidance up: which solver, the buildings' response from the disk cache, BLAS threads.
+
+:func:`solver_method` resolves ``guidance.solver: auto`` by the panel count;
+:func:`cached_response` builds a :mod:`pgflow_cli.guidance.responses` object
+or reads it back from :mod:`pgflow_cli.cache`, keyed by everything the build
+reads (the numerics' source among it, :func:`code_digest`);
+:class:`BlasThreads` caps the process-wide BLAS threads during a step. The
+law (:mod:`pgflow_cli.guidance.law`) calls these; nothing here imports it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import scipy
+
+from pgflow_cli import flow
+from pgflow_cli.cache import cached, digest, source_digest
+from pgflow_cli.guidance.responses import CoupledResponse, ExactResponse, ScaleResponse
+
+if TYPE_CHECKING:
+    from pgflow_cli.scenario import GuidanceConfig
+
+
+def solver_method(config: GuidanceConfig, panels: int) -> str:
+    """The solver guidance.solver asks for, ``auto`` resolved by the panel count."""
+    if config.solver != "auto":
+        return config.solver
+    if panels <= config.exact_panels:
+        return "exact"
+    return "scale" if panels > config.scale_panels else "coupled"
+
+
+def numerics_folders() -> tuple[Path, Path]:
+    """The package folders whose code builds a response: flow/ and guidance/ (every module in them counts).
+
+    The build reads nothing else of ours: the geometry comes in as the
+    triangles and the scenario as the config's values, both in the key.
+    """
+    return Path(flow.__file__).parent, Path(__file__).parent
+
+
+@functools.lru_cache(maxsize=1)
+def code_digest() -> str:
+    """A digest of the numerics' source (:func:`numerics_folders`): a cached response never outlives its code."""
+    return source_digest(*numerics_folders())
+
+
+def response_key(triangles: np.ndarray, config: GuidanceConfig, method: str, dtype: type) -> str:
+    """The cache key of a response: everything the build reads.
+
+    The triangles, the whole guidance config, the method and dtype, the
+    numerics' source and scipy's version (its LAPACK factors the matrix).
+    """
+    return digest(triangles, config.model_dump_json(), method, np.dtype(dtype).str, scipy.__version__, code_digest())
+
+
+def cached_response(triangles: np.ndarray, config: GuidanceConfig, method: str, dtype: type):
+    """The buildings' response for ``method``, from the on-disk cache (pgflow_cli.cache) when built before."""
+
+    def build():
+        if method == "exact":
+            return ExactResponse(triangles, config, dtype)
+        if method == "coupled":
+            return CoupledResponse(triangles, config)
+        return ScaleResponse(triangles, config)
+
+    return cached("guidance", response_key(triangles, config, method, dtype), build)
+
+
+class BlasThreads:
+    """The BLAS thread cap of guidance.blas_threads: ``threads`` (None: leave BLAS alone).
+
+    :meth:`limit` is re-entrant: inside an entered limit, a nested one
+    neither caps nor restores again.
+    """
+
+    def __init__(self, threads: int | None):
+        self.threads = threads
+        self._controller = None
+        self._pinned = False
+
+    @contextlib.contextmanager
+    def limit(self):
+        """A context capping the BLAS threads at ``threads`` (a no-op for None or when already inside one)."""
+        if self.threads is None or self._pinned:
+            yield
+            return
+        if self._controller is None:
+            from threadpoolctl import ThreadpoolController
+
+            self._controller = ThreadpoolController()
+        with self._controller.limit(limits=self.threads, user_api="blas"):
+            self._pinned = True
+            try:
+                yield
+            finally:
+                self._pinned = False
