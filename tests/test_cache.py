@@ -3,6 +3,7 @@
 import logging
 import os
 import pickle
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +11,9 @@ import pytest
 
 import pgflow_cli
 from pgflow_cli import cache
-from pgflow_cli.cache import cache_dir, cached, digest
+from pgflow_cli.cache import cache_dir, cached, digest, source_digest
+from pgflow_cli.guidance import build as guidance_build
+from pgflow_cli.scenario import GuidanceConfig
 
 KIND = "solver"
 
@@ -192,6 +195,67 @@ def test_digest_refuses_what_it_cannot_hash_faithfully():
     for part in ({"a": 1}, {1, 2}, object(), np.array([object()]), np.zeros(2, dtype=[("x", "f8")])):
         with pytest.raises(TypeError):
             digest(part)
+
+
+# ------------------------------------------------------------------ the guidance response's key
+
+@pytest.fixture
+def numerics(tmp_path) -> list[Path]:
+    """Copies of the folders whose source builds a guidance response (flow/, guidance/), to edit freely."""
+    copies = []
+    for folder in guidance_build.numerics_folders():
+        copies.append(tmp_path / folder.name)
+        shutil.copytree(folder, copies[-1], ignore=shutil.ignore_patterns("__pycache__"))
+    return copies
+
+
+def test_the_source_digest_counts_every_file_its_name_and_its_place(numerics):
+    assert [folder.name for folder in numerics] == ["flow", "guidance"]
+    base = source_digest(*numerics)
+    assert base == guidance_build.code_digest()        # only names inside the folders count, not where they lie
+    files = sorted(path for folder in numerics for path in folder.rglob("*.py"))
+    assert {"kernel.py", "law.py", "onsets.py", "responses.py", "build.py"} <= {path.name for path in files}
+    digests = set()
+    for path in files:
+        source = path.read_bytes()
+        path.write_bytes(source + b"\n")
+        digests.add(source_digest(*numerics))
+        path.write_bytes(source)
+    assert len(digests) == len(files) and base not in digests
+    assert source_digest(*numerics) == base
+    law, onsets = numerics[1] / "law.py", numerics[1] / "onsets.py"
+    (numerics[1] / "extra.py").write_text("")
+    assert source_digest(*numerics) != base             # a new module
+    (numerics[1] / "extra.py").unlink()
+    onsets.rename(numerics[1] / "sources.py")
+    assert source_digest(*numerics) != base             # a renamed one
+    (numerics[1] / "sources.py").rename(onsets)
+    law_source, onsets_source = law.read_bytes(), onsets.read_bytes()
+    law.write_bytes(law_source + onsets_source[-40:])
+    onsets.write_bytes(onsets_source[:-40])
+    assert source_digest(*numerics) != base             # code moved from one module to another
+
+
+def test_an_edit_of_the_numerics_gives_the_guidance_response_another_key(numerics, monkeypatch):
+    triangles = np.array([[[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0]]])
+    config = GuidanceConfig()
+    monkeypatch.setattr(guidance_build, "numerics_folders", lambda: tuple(numerics))
+    guidance_build.code_digest.cache_clear()
+    try:
+        base = guidance_build.response_key(triangles, config, "coupled", np.float64)
+        assert guidance_build.response_key(triangles.copy(), GuidanceConfig(), "coupled", np.float64) == base
+        others = {guidance_build.response_key(triangles + 1e-9, config, "coupled", np.float64),
+                  guidance_build.response_key(triangles, GuidanceConfig(speed=0.6), "coupled", np.float64),
+                  guidance_build.response_key(triangles, config, "exact", np.float64),
+                  guidance_build.response_key(triangles, config, "coupled", np.float32)}
+        for folder, name in ((numerics[0], "kernel.py"), (numerics[1], "responses.py")):
+            path = folder / name
+            path.write_bytes(path.read_bytes() + b"# edited\n")
+            guidance_build.code_digest.cache_clear()
+            others.add(guidance_build.response_key(triangles, config, "coupled", np.float64))
+        assert len(others) == 6 and base not in others
+    finally:
+        guidance_build.code_digest.cache_clear()
 
 
 # ------------------------------------------------------------------ damaged entries
