@@ -93,8 +93,8 @@ def test_a_kernel_that_does_not_compile_leaves_numpy(monkeypatch, scene, caplog)
 def test_the_copied_constants_are_guidance_s():
     from pgflow_cli import guidance
 
-    assert compiled._COINCIDENT_SQ == guidance.COINCIDENT_SQ
-    assert compiled._VERTICAL_SINE == guidance.VERTICAL_SINE
+    assert pgflow_cli.flow.COINCIDENT_SQ == guidance.COINCIDENT_SQ
+    assert pgflow_cli.flow.VERTICAL_SINE == guidance.VERTICAL_SINE
 
 
 def test_exact_velocity_is_the_kernel_for_one_pair():

@@ -33,21 +33,17 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
 
+from .common import FOUR_PI, FROM_LOW, FROM_RHS, INTO_LOW, INTO_RESULT, MIN_DISTANCE_SQ
 from .elements import ground_images
 from .kernel import FAR_FIELD_FACTOR, QUADRATURE_FACTOR, Panels, _kernel
 
 log = logging.getLogger(__name__)
 
 SINGLE = np.float32
-_FOUR_PI = 4.0 * np.pi
 
 #: Float32 (point, source) elements per chunk: 128 kB per temporary, so a
 #: chunk's half-dozen temporaries stay in a core's L2 cache.
 _CHUNK_ELEMENTS = 1 << 15
-
-#: Squared distances are floored at this (m^2): a point on a point source
-#: (never a vehicle, which is never on a panel) gets a finite, zero-offset term.
-_MIN_DISTANCE_SQ = 1e-12
 
 #: Off-diagonal blocks are truncated where their singular values fall below
 #: this fraction of the largest singular value of A^-1 (cond(A) is of order
@@ -74,12 +70,6 @@ _OVERSAMPLING = 8
 #: side, the compiled kernels of flow.compiled do the work; above it the
 #: matrix products (BLAS) below are faster.
 COMPILED_ROWS = 16
-
-
-#: The compiled solve's program: a product reads the right-hand sides or the low-rank products, and adds
-#: into the low-rank products or the result (CompressedInverse._flattened).
-FROM_RHS, FROM_LOW = 0, 1
-INTO_LOW, INTO_RESULT = 0, 1
 
 
 def compiled_kernels():
@@ -311,7 +301,7 @@ class PointInfluence:
         self._distance = _distance_columns(c)                                        # (5, n)
         # (s, |s|^2, 1) @ this = (c - s) . n / (4 pi)
         self._offset = np.ascontiguousarray(np.column_stack([-normals, np.zeros(len(c)),
-                                                             np.einsum("nd,nd->n", c, normals)]).T / _FOUR_PI,
+                                                             np.einsum("nd,nd->n", c, normals)]).T / FOUR_PI,
                                             dtype=SINGLE)
         #: for flow.compiled: the shifted centroids (3, n) and the normals (3, n), float64
         self.kernel_arrays = (np.ascontiguousarray(c.T, dtype=float), np.ascontiguousarray(normals.T, dtype=float))
@@ -322,7 +312,7 @@ class PointInfluence:
         out = np.empty((len(s), self.count), dtype=SINGLE) if out is None else out
         for rows in _chunks(len(s), self.count):
             dist_sq = s[rows] @ self._distance
-            np.maximum(dist_sq, SINGLE(_MIN_DISTANCE_SQ), out=dist_sq)
+            np.maximum(dist_sq, SINGLE(MIN_DISTANCE_SQ), out=dist_sq)
             cube = np.sqrt(dist_sq)
             cube *= dist_sq
             np.divide(s[rows] @ self._offset, cube, out=out[rows])
@@ -394,8 +384,8 @@ class PanelField:
         copies = 2 if ground else 1
         # columns ordered Gauss point q, then source (panels, then images)
         gauss = (sources.gauss_points - origin).transpose(1, 0, 2).reshape(-1, 3)
-        self._gauss = _PointSet(gauss, 3 * copies, panels.areas / (3.0 * _FOUR_PI))
-        self._centroids = _PointSet(sources.centroids - origin, copies, panels.areas / _FOUR_PI)
+        self._gauss = _PointSet(gauss, 3 * copies, panels.areas / (3.0 * FOUR_PI))
+        self._centroids = _PointSet(sources.centroids - origin, copies, panels.areas / FOUR_PI)
         self._near_sq = ((QUADRATURE_FACTOR * sources.radii) ** 2).astype(SINGLE)
         self.far_distance = far_factor * float(sources.radii.max())
         #: for flow.compiled.gauss_velocity: the Gauss points (3 points, 3, sources) shifted, float32,
@@ -435,7 +425,7 @@ class PanelField:
                 i, j = np.nonzero(dist_sq[:, :s] < self._near_sq)
                 near_rows.append(i + rows.start)
                 near_sources.append(j)
-            np.maximum(dist_sq, SINGLE(_MIN_DISTANCE_SQ), out=dist_sq)
+            np.maximum(dist_sq, SINGLE(MIN_DISTANCE_SQ), out=dist_sq)
             weight = np.sqrt(dist_sq)
             weight *= dist_sq
             per_panel = weight.reshape(len(dist_sq), sources.per_panel, self.count)

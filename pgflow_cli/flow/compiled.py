@@ -39,7 +39,7 @@ import math
 import numba
 import numpy as np
 
-from .batched import _MIN_DISTANCE_SQ, FROM_LOW, FROM_RHS, INTO_LOW, INTO_RESULT
+from .common import COINCIDENT_SQ, FOUR_PI, FROM_LOW, FROM_RHS, INTO_LOW, INTO_RESULT, MIN_DISTANCE_SQ, VERTICAL_SINE
 from .kernel import _SERIES_TERMS, _SERIES_U_MAX
 
 #: No exceptions on division by zero (inf, as numpy), so the loops vectorise.
@@ -50,7 +50,6 @@ _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 #: stays deterministic on a machine, to round-off across machines.
 _SUMS = {**_JIT, "fastmath": {"reassoc"}}
 
-_FOUR_PI = 4.0 * math.pi
 _EPSILON = float(np.finfo(np.float64).eps)
 
 
@@ -106,7 +105,7 @@ def exact_velocity(x, j, centroids, normals, areas, radii_sq, edge_normals, edge
     omega = 2.0 * math.atan2(triple, denom)
     for d in range(3):
         out[d] = ((weight[0] * edge_normals[0, d, j] + weight[1] * edge_normals[1, d, j]
-                   + weight[2] * edge_normals[2, d, j]) + omega * normals[d, j]) / _FOUR_PI
+                   + weight[2] * edge_normals[2, d, j]) + omega * normals[d, j]) / FOUR_PI
     return out
 
 
@@ -130,7 +129,7 @@ def gauss_velocity(x, shifted, sigma, gauss, weight, near_sq, centroids, normals
     out = np.zeros((m, 3))
     near = np.empty(count, dtype=np.bool_)
     work = np.empty((9, 3))
-    floor = np.float32(_MIN_DISTANCE_SQ)
+    floor = np.float32(MIN_DISTANCE_SQ)
     for i in range(m):
         x0, x1, x2 = np.float32(shifted[i, 0]), np.float32(shifted[i, 1]), np.float32(shifted[i, 2])
         for s in range(count):
@@ -204,14 +203,14 @@ def _influence_row(point, mirror, centroids, normals, out):
     for i in range(len(out)):
         d0, d1, d2 = cx[i] - p0, cy[i] - p1, cz[i] - p2
         dist_sq = d0 * d0 + d1 * d1 + d2 * d2
-        dist_sq = dist_sq if dist_sq > _MIN_DISTANCE_SQ else _MIN_DISTANCE_SQ
-        out[i] = (nx[i] * d0 + ny[i] * d1 + nz[i] * d2) / (_FOUR_PI * dist_sq * math.sqrt(dist_sq))
+        dist_sq = dist_sq if dist_sq > MIN_DISTANCE_SQ else MIN_DISTANCE_SQ
+        out[i] = (nx[i] * d0 + ny[i] * d1 + nz[i] * d2) / (FOUR_PI * dist_sq * math.sqrt(dist_sq))
     if mirror:
         for i in range(len(out)):
             d0, d1, d2 = cx[i] - p0, cy[i] - p1, cz[i] + p2
             dist_sq = d0 * d0 + d1 * d1 + d2 * d2
-            dist_sq = dist_sq if dist_sq > _MIN_DISTANCE_SQ else _MIN_DISTANCE_SQ
-            out[i] += (nx[i] * d0 + ny[i] * d1 + nz[i] * d2) / (_FOUR_PI * dist_sq * math.sqrt(dist_sq))
+            dist_sq = dist_sq if dist_sq > MIN_DISTANCE_SQ else MIN_DISTANCE_SQ
+            out[i] += (nx[i] * d0 + ny[i] * d1 + nz[i] * d2) / (FOUR_PI * dist_sq * math.sqrt(dist_sq))
 
 
 @numba.njit(**_JIT)
@@ -222,7 +221,7 @@ def compressed_apply(rhs, program, data, rank):
     column, q, data offset): add source[:, column:column + p] @ the block
     (p, q) stored row-major at data[offset:] into the target's q columns;
     the source is rhs or the low-rank products (k, rank), the target those
-    products or the result (batched.FROM_*, INTO_*). Every target starts at
+    products or the result (common.FROM_*, INTO_*). Every target starts at
     zero; rows run in order.
     """
     k, n = rhs.shape
@@ -303,12 +302,12 @@ def coupled_flow(x, goals, radii, target_strength, vehicle_strength, ground, mir
     out = np.empty((count, 3))
     for k in range(count):
         for d in range(3):
-            out[k, d] = freestream[d] + target_strength * (goals[k, d] - x[k, d]) / _FOUR_PI
+            out[k, d] = freestream[d] + target_strength * (goals[k, d] - x[k, d]) / FOUR_PI
         if mirror_goals:
             d0, d1, d2 = x[k, 0] - goals[k, 0], x[k, 1] - goals[k, 1], x[k, 2] + goals[k, 2]
             dist_sq = d0 * d0 + d1 * d1 + d2 * d2
-            if dist_sq > _COINCIDENT_SQ:
-                f = strengths[k] / (_FOUR_PI * dist_sq * math.sqrt(dist_sq))
+            if dist_sq > COINCIDENT_SQ:
+                f = strengths[k] / (FOUR_PI * dist_sq * math.sqrt(dist_sq))
                 out[k, 0] += f * d0
                 out[k, 1] += f * d1
                 out[k, 2] += f * d2
@@ -319,11 +318,6 @@ def coupled_flow(x, goals, radii, target_strength, vehicle_strength, ground, mir
 
 
 # ------------------------------------------------------- guidance's per-vehicle arithmetic
-
-#: guidance's constants (flow may not import guidance; tests/test_compiled.py checks that they agree)
-_COINCIDENT_SQ = 1e-12          # as guidance._COINCIDENT_SQ
-_VERTICAL_SINE = 1e-3           # as guidance._VERTICAL_SINE
-
 
 @numba.njit(**_JIT)
 def vehicle_onsets(x, radii, vehicle_strength, ground):
@@ -348,16 +342,16 @@ def vehicle_onsets(x, radii, vehicle_strength, ground):
             cube *= math.sqrt(cube)
             strength = vehicle_strength / cube
             strengths[k, j] = strength
-            if separation_sq > _COINCIDENT_SQ:
+            if separation_sq > COINCIDENT_SQ:
                 f = strength / (separation_sq * math.sqrt(separation_sq))
                 v0, v1, v2 = v0 + f * d0, v1 + f * d1, v2 + f * d2
             if ground:
                 d2 = x[k, 2] + x[j, 2]                          # to the image (x_j, y_j, -z_j)
                 dist_sq = d0 * d0 + d1 * d1 + d2 * d2
-                if dist_sq > _COINCIDENT_SQ:
+                if dist_sq > COINCIDENT_SQ:
                     f = strength / (dist_sq * math.sqrt(dist_sq))
                     v0, v1, v2 = v0 + f * d0, v1 + f * d1, v2 + f * d2
-        flow[k, 0], flow[k, 1], flow[k, 2] = v0 / _FOUR_PI, v1 / _FOUR_PI, v2 / _FOUR_PI
+        flow[k, 0], flow[k, 1], flow[k, 2] = v0 / FOUR_PI, v1 / FOUR_PI, v2 / FOUR_PI
     return strengths, flow
 
 
@@ -377,7 +371,7 @@ def stall(x, goals, flow, target_strength, stall_ratio, cos_stall):
         t0, t1, t2 = goals[k, 0] - x[k, 0], goals[k, 1] - x[k, 1], goals[k, 2] - x[k, 2]
         d = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
         distance[k] = d
-        attraction[k] = target_strength * d / _FOUR_PI
+        attraction[k] = target_strength * d / FOUR_PI
         scale = d if d > 0.0 else 1.0
         g0, g1, g2 = t0 / scale, t1 / scale, t2 / scale
         speed = math.sqrt(flow[k, 0] * flow[k, 0] + flow[k, 1] * flow[k, 1] + flow[k, 2] * flow[k, 2])
@@ -389,7 +383,7 @@ def stall(x, goals, flow, target_strength, stall_ratio, cos_stall):
                 backwards = min(max((away - cos_stall) / max(1.0 - cos_stall, _EPSILON), 0.0), 1.0)
             amount[k] = max(weak, backwards)
         norm = math.sqrt(g1 * g1 + g0 * g0)                      # |up x goal direction| = |(-g1, g0, 0)|
-        if norm >= _VERTICAL_SINE:
+        if norm >= VERTICAL_SINE:
             left[k, 0], left[k, 1] = -g1 / norm, g0 / norm
         else:
             left[k, 0] = 1.0

@@ -11,9 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .kernel import _distance_sq, _inverse_cube
-
-_FOUR_PI = 4.0 * np.pi
+from .common import FOUR_PI, distance_sq, inverse_cube
 
 
 def ground_images(points: np.ndarray) -> np.ndarray:
@@ -52,7 +50,7 @@ def point_source_velocity(points: np.ndarray, sources: np.ndarray, strengths: np
     delta = x[:, None, :] - src[None, :, :]                       # (m, s, 3)
     dist = np.sqrt(np.einsum("msd,msd->ms", delta, delta))
     with np.errstate(divide="ignore", invalid="ignore"):
-        weight = np.where(dist > 0.0, q / (_FOUR_PI * dist ** 3), 0.0)
+        weight = np.where(dist > 0.0, q / (FOUR_PI * dist ** 3), 0.0)
     return np.einsum("ms,msd->md", weight, delta)
 
 
@@ -73,9 +71,9 @@ def point_source_normal_influence(points: np.ndarray, normals: np.ndarray, sourc
     src = np.asarray(sources, dtype=float).reshape(-1, 3)
     if mirror_z:
         src = np.concatenate([src, ground_images(src)])
-    out = _inverse_cube(_distance_sq(x, src))
+    out = inverse_cube(distance_sq(x, src))
     out *= np.einsum("md,md->m", x, nrm)[:, None] - nrm @ src.T          # (x - x0) . n
-    out *= 1.0 / _FOUR_PI
+    out *= 1.0 / FOUR_PI
     if mirror_z:
         half = out.shape[1] // 2
         return out[:, :half] + out[:, half:]

@@ -43,6 +43,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .common import FOUR_PI, distance_sq, inverse_cube
+
 #: Beyond this many panel radii (centroid-to-farthest-vertex distances), a
 #: panel is replaced by a point source of strength sigma * area at its
 #: centroid. Measured (tests/test_flow_kernel.py): worst relative error per
@@ -77,7 +79,6 @@ _FAR_CHUNK_PAIRS = 1 << 20
 #: A triangle with double area below this fraction of its longest edge squared is degenerate.
 _DEGENERATE_RATIO = 1e-12
 
-_FOUR_PI = 4.0 * np.pi
 _NEXT = np.array([1, 2, 0])
 
 
@@ -210,7 +211,7 @@ def _kernel(x, centroids, normals, areas, radii_sq, edge_normals, edge_lengths, 
     triple += 0.0  # turns -0.0 into +0.0: a point on the panel gets the n-side limit
     denom = r[0] * r[1] * r[2] + dot[0] * r[2] + dot[1] * r[0] + dot[2] * r[1]
     omega = 2.0 * np.arctan2(triple, denom)
-    return np.stack([((weight * edge_normals[:, d]).sum(axis=0) + omega * normals[d]) / _FOUR_PI for d in range(3)])
+    return np.stack([((weight * edge_normals[:, d]).sum(axis=0) + omega * normals[d]) / FOUR_PI for d in range(3)])
 
 
 def _row_chunks(m: int, n: int, pairs: int = _CHUNK_PAIRS):
@@ -259,27 +260,12 @@ def source_triangle_velocity(points: np.ndarray, triangles: np.ndarray) -> np.nd
     return panel_velocity_exact(points, Panels.from_triangles(triangles))
 
 
-def _distance_sq(x: np.ndarray, centres: np.ndarray) -> np.ndarray:
-    """(m, n) squared distances by one matrix product (no (m, n, 3) temporary)."""
-    dist_sq = (np.einsum("md,md->m", x, x)[:, None] + np.einsum("nd,nd->n", centres, centres)[None, :]
-               - 2.0 * (x @ centres.T))
-    return np.maximum(dist_sq, 0.0)
-
-
-def _inverse_cube(dist_sq: np.ndarray) -> np.ndarray:
-    """1 / dist^3 from squared distances, 0 where the distance is 0."""
-    safe = np.where(dist_sq > 0.0, dist_sq, np.inf)
-    out = np.sqrt(safe)
-    out *= safe
-    return np.reciprocal(out, out=out)
-
-
 def _point_velocity(x: np.ndarray, centres: np.ndarray, strengths: np.ndarray) -> np.ndarray:
     """Point sources' velocity, pairwise; x and centres (..., 3), strengths (...)."""
     delta = x - centres
     dist = np.sqrt(np.einsum("...d,...d->...", delta, delta))
     with np.errstate(divide="ignore", invalid="ignore"):
-        scale = np.where(dist > 0.0, strengths / (_FOUR_PI * dist ** 3), 0.0)
+        scale = np.where(dist > 0.0, strengths / (FOUR_PI * dist ** 3), 0.0)
     return scale[..., None] * delta
 
 
@@ -296,11 +282,11 @@ def _close_pairs(x: np.ndarray, panels: Panels, i: np.ndarray, j: np.ndarray,
     for chunk in _pair_chunks(len(g)):
         q = g[chunk]
         xq, jq = x[i[q]].T, j[q]
-        weight = panels.areas[jq] * (1.0 / (3.0 * _FOUR_PI))
+        weight = panels.areas[jq] * (1.0 / (3.0 * FOUR_PI))
         total = np.zeros((3, len(q)))
         for point in gauss:                                                     # the 3 Gauss points
             delta = xq - point[:, jq]
-            scale = _inverse_cube(delta[0] * delta[0] + delta[1] * delta[1] + delta[2] * delta[2])
+            scale = inverse_cube(delta[0] * delta[0] + delta[1] * delta[1] + delta[2] * delta[2])
             scale *= weight
             total += scale * delta
         out[q] = total.T
@@ -330,7 +316,7 @@ def panel_velocity(points: np.ndarray, panels: Panels, *,
     if far_factor is None:
         return panel_velocity_exact(x, panels)
     out = _point_velocity(x[:, None, :], panels.centroids[None], panels.areas[None])
-    _, i, j, exact = _tiers(_distance_sq(x, panels.centroids), panels.radii, far_factor)
+    _, i, j, exact = _tiers(distance_sq(x, panels.centroids), panels.radii, far_factor)
     out[i, j] = _close_pairs(x, panels, i, j, exact)
     return out
 
@@ -366,10 +352,10 @@ def induced_velocity(points: np.ndarray, panels: Panels, sigma: np.ndarray, *,
 
 def _hybrid_velocity(x: np.ndarray, panels: Panels, sigma: np.ndarray, far_factor: float) -> np.ndarray:
     """induced_velocity for one block of points: far pairs by a matrix product, close pairs one by one."""
-    dist_sq = _distance_sq(x, panels.centroids)
+    dist_sq = distance_sq(x, panels.centroids)
     far, i, j, exact = _tiers(dist_sq, panels.radii, far_factor)
-    weight = _inverse_cube(dist_sq)
-    weight *= sigma * (panels.areas / _FOUR_PI)
+    weight = inverse_cube(dist_sq)
+    weight *= sigma * (panels.areas / FOUR_PI)
     weight[~far] = 0.0
     out = x * weight.sum(axis=1)[:, None] - weight @ panels.centroids
     if len(i):

@@ -26,12 +26,11 @@ import logging
 import numpy as np
 import scipy.linalg
 
-from .kernel import (_FAR_CHUNK_PAIRS, FAR_FIELD_FACTOR, Panels, _close_pairs, _distance_sq, _inverse_cube,
-                     _kernel, _row_chunks, _tiers, induced_velocity)
+from .common import FOUR_PI, distance_sq, inverse_cube
+from .kernel import (_FAR_CHUNK_PAIRS, FAR_FIELD_FACTOR, Panels, _close_pairs, _kernel, _row_chunks, _tiers,
+                     induced_velocity)
 
 log = logging.getLogger(__name__)
-
-_FOUR_PI = 4.0 * np.pi
 
 #: Heights within this fraction of the scene size of z = 0 count as on the
 #: ground (round-off of meshes built in metres, far below any panel size).
@@ -63,10 +62,10 @@ def _normal_influence(panels: Panels, sources: Panels, far_factor: float | None)
     out = np.empty((len(panels), len(sources)))
     for rows in _row_chunks(len(x), len(sources), _FAR_CHUNK_PAIRS):
         xr, nr = x[rows], nrm[rows]
-        dist_sq = _distance_sq(xr, sources.centroids)
-        block = _inverse_cube(dist_sq)
+        dist_sq = distance_sq(xr, sources.centroids)
+        block = inverse_cube(dist_sq)
         block *= np.einsum("nd,nd->n", xr, nr)[:, None] - nr @ sources.centroids.T  # (c_i - c_j) . n_i
-        block *= sources.areas / _FOUR_PI
+        block *= sources.areas / FOUR_PI
         _, i, j, exact = _tiers(dist_sq, sources.radii, far_factor)
         block[i, j] = np.einsum("pd,pd->p", _close_pairs(xr, sources, i, j, exact), nr[i])
         out[rows] = block

@@ -1,0 +1,43 @@
+"""What several flow modules share: constants, the compiled solve's codes, point-source distance helpers.
+
+Imports nothing of ours, so every flow module (the compiled kernels
+included, for which these floats are compile-time constants) may use it
+without a cycle.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: The 4 pi of every source's 1 / (4 pi r^2) (bit for bit 4.0 * math.pi).
+FOUR_PI = 4.0 * np.pi
+
+#: Squared distances are floored at this (m^2): a point on a point source
+#: (never a vehicle, which is never on a panel) gets a finite, zero-offset term.
+MIN_DISTANCE_SQ = 1e-12
+
+#: The compiled solve's program (batched.CompressedInverse for compiled.compressed_apply): a product reads the
+#: right-hand sides or the low-rank products, and adds into the low-rank products or the result.
+FROM_RHS, FROM_LOW = 0, 1
+INTO_LOW, INTO_RESULT = 0, 1
+
+#: guidance's constants, which its compiled twins bake in (flow may not import guidance; tests/test_compiled.py
+#: checks that they agree): point elements closer than this (squared, m^2: 1 micrometre) to a point give it
+#: nothing; a goal within this sine (0.06 degrees) of straight above or below has no "left" (east is taken).
+COINCIDENT_SQ = 1e-12           # as guidance._COINCIDENT_SQ
+VERTICAL_SINE = 1e-3            # as guidance._VERTICAL_SINE
+
+
+def distance_sq(x: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """(m, n) squared distances by one matrix product (no (m, n, 3) temporary)."""
+    dist_sq = (np.einsum("md,md->m", x, x)[:, None] + np.einsum("nd,nd->n", centres, centres)[None, :]
+               - 2.0 * (x @ centres.T))
+    return np.maximum(dist_sq, 0.0)
+
+
+def inverse_cube(dist_sq: np.ndarray) -> np.ndarray:
+    """1 / dist^3 from squared distances, 0 where the distance is 0."""
+    safe = np.where(dist_sq > 0.0, dist_sq, np.inf)
+    out = np.sqrt(safe)
+    out *= safe
+    return np.reciprocal(out, out=out)
