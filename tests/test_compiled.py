@@ -11,7 +11,7 @@ from pgflow_cli.flow import PanelSolver, Panels
 from pgflow_cli.flow import compiled
 from pgflow_cli.flow.batched import COMPILED_ROWS, CompressedInverse, PanelField, PointInfluence, compiled_kernels, \
     panel_blocks
-from pgflow_cli.flow.kernel import _kernel
+from pgflow_cli.flow.kernel import exact_kernel
 from pgflow_cli.guidance import Guidance, Onsets, command_velocity, stall_terms
 from pgflow_cli.scenario import GuidanceConfig
 
@@ -110,7 +110,7 @@ def test_exact_velocity_is_the_kernel_for_one_pair():
         points = np.array([c, c + 0.3 * radius * panels.normals[j], edge_middle + 0.01 * radius * rng.normal(size=3),
                            c + 1e3 * radius * rng.normal(size=3), c - 2.0 * radius * panels.normals[j],
                            triangles[j, 0] + 0.1 * radius * rng.normal(size=3)])
-        expected = _kernel(points.T, *panels._pairs(np.full(len(points), j))).T
+        expected = exact_kernel(points.T, *panels.layout_at(np.full(len(points), j))).T
         for point, value in zip(points, expected):
             got = compiled.exact_velocity(point, j, *panels.layout, work)
             np.testing.assert_allclose(got, value, rtol=1e-12, atol=1e-15 * np.abs(value).max())

@@ -35,7 +35,7 @@ import scipy.sparse.csgraph
 
 from .common import FOUR_PI, FROM_LOW, FROM_RHS, INTO_LOW, INTO_RESULT, MIN_DISTANCE_SQ
 from .elements import ground_images
-from .kernel import FAR_FIELD_FACTOR, QUADRATURE_FACTOR, Panels, _kernel
+from .kernel import FAR_FIELD_FACTOR, QUADRATURE_FACTOR, Panels, exact_kernel
 
 log = logging.getLogger(__name__)
 
@@ -467,7 +467,7 @@ class NearPairs:
 
     def correction(self, count: int) -> np.ndarray:
         """(count, 3): the exact velocity of every pair times its density, summed per row."""
-        change = _kernel(self.points.T, *self.sources._pairs(self.panel)).T * self.sigma[:, None]     # (p, 3)
+        change = exact_kernel(self.points.T, *self.sources.layout_at(self.panel)).T * self.sigma[:, None]  # (p, 3)
         out = np.zeros((count, 3))
         for d in range(3):
             out[:, d] = np.bincount(self.rows, weights=change[:, d], minlength=count)

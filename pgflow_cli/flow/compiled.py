@@ -12,7 +12,7 @@ function (its twin, which tests/test_compiled.py holds it to) in one call:
 * :func:`gauss_velocity` -- batched.PanelField.velocity: three Gauss points
   per panel from float32 differences (at least QUADRATURE_FACTOR radii
   long), the pairs closer than that by :func:`exact_velocity` (float64,
-  kernel._kernel for one pair);
+  kernel.exact_kernel for one pair);
 * :func:`vehicle_onsets`, :func:`stall`, :func:`command`,
   :func:`box_distance`, :func:`near_bodies`, :func:`signed_distance` --
   guidance's per-vehicle arithmetic (the vehicles' sources, the two halves of
@@ -40,7 +40,7 @@ import numba
 import numpy as np
 
 from .common import COINCIDENT_SQ, FOUR_PI, FROM_LOW, FROM_RHS, INTO_LOW, INTO_RESULT, MIN_DISTANCE_SQ, VERTICAL_SINE
-from .kernel import _SERIES_TERMS, _SERIES_U_MAX
+from .kernel import SERIES_TERMS, SERIES_U_MAX
 
 #: No exceptions on division by zero (inf, as numpy), so the loops vectorise.
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
@@ -56,7 +56,7 @@ _EPSILON = float(np.finfo(np.float64).eps)
 
 @numba.njit(**_JIT)
 def exact_velocity(x, j, centroids, normals, areas, radii_sq, edge_normals, edge_lengths, offsets, slack, work):
-    """(3,) exact unit-density velocity of panel j at the point x (3,): kernel._kernel for one pair.
+    """(3,) exact unit-density velocity of panel j at the point x (3,): kernel.exact_kernel for one pair.
 
     The panel arrays are Panels.layout (component-first, panel axis last);
     work : (9, 3) float scratch, whose row 8 is returned (no allocation per pair).
@@ -88,10 +88,10 @@ def exact_velocity(x, j, centroids, normals, areas, radii_sq, edge_normals, edge
             t = (c0 * c0 + c1 * c1 + c2 * c2) / (rr - dot[k])
         length = edge_lengths[k, j]
         u = length / s
-        if u <= _SERIES_U_MAX:                        # far from the edge: atanh(u) - u from its series
+        if u <= SERIES_U_MAX:                         # far from the edge: atanh(u) - u from its series
             u2 = u * u
-            series = 1.0 / (2 * _SERIES_TERMS + 1)
-            for term in range(_SERIES_TERMS - 1, 0, -1):
+            series = 1.0 / (2 * SERIES_TERMS + 1)
+            for term in range(SERIES_TERMS - 1, 0, -1):
                 series *= u2
                 series += 1.0 / (2 * term + 1)
             excess = series * u2 * u

@@ -30,8 +30,9 @@ surface out to 1e6 panel sizes and beyond.
 Away from a panel cheaper forms are accurate enough (<= 0.5 % per panel,
 measured): beyond FAR_FIELD_FACTOR panel radii a point source at the
 centroid, between QUADRATURE_FACTOR and FAR_FIELD_FACTOR three point sources
-at Gauss points; :func:`panel_velocity` and :func:`induced_velocity` use
-these tiers unless asked for the exact kernel everywhere.
+at Gauss points; :func:`panel_velocity`, :func:`induced_velocity` and
+:func:`panel_normal_influence` (a panel method's influence matrix) use these
+tiers unless asked for the exact kernel everywhere.
 
 All functions are vectorised over points and panels; none loops in Python
 over either (only over fixed-size chunks, to bound memory).
@@ -65,8 +66,8 @@ _GAUSS_BARYCENTRIC = np.array([[4.0, 1.0, 1.0], [1.0, 4.0, 1.0], [1.0, 1.0, 4.0]
 #: Up to this u = d_k / (r_k + r_k+1), atanh(u) - u is summed from its series
 #: (6 terms reach 1e-19 relative at u = 0.02); above it, from the logarithm,
 #: whose absolute error there is below 1e-14 of the panel's velocity.
-_SERIES_U_MAX = 0.02
-_SERIES_TERMS = 6
+SERIES_U_MAX = 0.02
+SERIES_TERMS = 6
 
 #: (point, panel) pairs per chunk: bounds the kernel's ~60 temporaries to
 #: 0.5 MB each (they stay in cache).
@@ -158,23 +159,23 @@ class Panels:
         """These panels followed by ``other``'s."""
         return Panels.from_triangles(np.concatenate([self.vertices, other.vertices]))
 
-    def _pairs(self, index) -> tuple:
+    def layout_at(self, index) -> tuple:
         """The layout indexed on its panel axis (a panel index array, or (None, slice))."""
         return tuple(a[..., index] if not isinstance(index, tuple) else a[(Ellipsis, *index)]
                      for a in self.layout)
 
 
 def _atanh_minus_identity(u: np.ndarray) -> np.ndarray:
-    """atanh(u) - u for 0 <= u <= _SERIES_U_MAX, from its series (no cancellation)."""
+    """atanh(u) - u for 0 <= u <= SERIES_U_MAX, from its series (no cancellation)."""
     u2 = u * u
-    series = np.full_like(u, 1.0 / (2 * _SERIES_TERMS + 1))
-    for j in range(_SERIES_TERMS - 1, 0, -1):
+    series = np.full_like(u, 1.0 / (2 * SERIES_TERMS + 1))
+    for j in range(SERIES_TERMS - 1, 0, -1):
         series *= u2
         series += 1.0 / (2 * j + 1)
     return series * u2 * u
 
 
-def _kernel(x, centroids, normals, areas, radii_sq, edge_normals, edge_lengths, offsets, slack):
+def exact_kernel(x, centroids, normals, areas, radii_sq, edge_normals, edge_lengths, offsets, slack):
     """Exact unit-density velocity, component-wise.
 
     x : (3, ...) point coordinates; the panel arrays are component-first too
@@ -203,8 +204,8 @@ def _kernel(x, centroids, normals, areas, radii_sq, edge_normals, edge_lengths, 
         t = np.where(dot >= 0.0, rr + dot, (c0 * c0 + c1 * c1 + c2 * c2) / (rr - dot))
         u = edge_lengths / s
         excess = 0.5 * np.log1p(edge_lengths * (s + edge_lengths) / t) - u
-        if u.size and u.min() <= _SERIES_U_MAX:   # far from the edge (never for near pairs): the series
-            excess = np.where(u <= _SERIES_U_MAX, _atanh_minus_identity(np.minimum(u, _SERIES_U_MAX)), excess)
+        if u.size and u.min() <= SERIES_U_MAX:    # far from the edge (never for near pairs): the series
+            excess = np.where(u <= SERIES_U_MAX, _atanh_minus_identity(np.minimum(u, SERIES_U_MAX)), excess)
         weight = (gap + gap[_NEXT]) / (s * ref) + 2.0 * excess / edge_lengths
     # Van Oosterom & Strackee: tan(Omega / 2) = b1.(b2 x b3) / denominator, b1.(b2 x b3) = 2 A h
     triple = 2.0 * areas * (b_c[0] * normals[0] + b_c[1] * normals[1] + b_c[2] * normals[2])
@@ -242,9 +243,9 @@ def panel_velocity_exact(points: np.ndarray, panels: Panels) -> np.ndarray:
     """
     x = _as_points(points)
     out = np.empty((len(x), len(panels), 3))
-    arrays = panels._pairs((None, slice(None)))
+    arrays = panels.layout_at((None, slice(None)))
     for rows in _row_chunks(len(x), len(panels)):
-        out[rows] = np.moveaxis(_kernel(x[rows].T[:, :, None], *arrays), 0, -1)
+        out[rows] = np.moveaxis(exact_kernel(x[rows].T[:, :, None], *arrays), 0, -1)
     return out
 
 
@@ -277,7 +278,7 @@ def _close_pairs(x: np.ndarray, panels: Panels, i: np.ndarray, j: np.ndarray,
     g = np.nonzero(~exact)[0]
     for chunk in _pair_chunks(len(e)):
         q = e[chunk]
-        out[q] = _kernel(x[i[q]].T, *panels._pairs(j[q])).T
+        out[q] = exact_kernel(x[i[q]].T, *panels.layout_at(j[q])).T
     gauss = panels.gauss_layout
     for chunk in _pair_chunks(len(g)):
         q = g[chunk]
@@ -339,9 +340,9 @@ def induced_velocity(points: np.ndarray, panels: Panels, sigma: np.ndarray, *,
     per_point = sigma.ndim == 2
     out = np.empty((len(x), 3))
     if far_factor is None:
-        arrays = panels._pairs((None, slice(None)))
+        arrays = panels.layout_at((None, slice(None)))
         for rows in _row_chunks(len(x), n):
-            unit = _kernel(x[rows].T[:, :, None], *arrays)             # (3, rows, n)
+            unit = exact_kernel(x[rows].T[:, :, None], *arrays)        # (3, rows, n)
             out[rows] = np.einsum("dmn,mn->md", unit, np.broadcast_to(sigma[rows] if per_point else sigma,
                                                                        unit.shape[1:]))
         return out
@@ -363,4 +364,32 @@ def _hybrid_velocity(x: np.ndarray, panels: Panels, sigma: np.ndarray, far_facto
         close *= (sigma[i, j] if sigma.ndim == 2 else sigma[j])[:, None]
         for d in range(3):
             out[:, d] += np.bincount(i, weights=close[:, d], minlength=len(x))
+    return out
+
+
+def panel_normal_influence(panels: Panels, sources: Panels, far_factor: float | None) -> np.ndarray:
+    """(n, s) normal velocity at panels' centroids due to unit density on each source panel.
+
+    The influence matrix of a panel method: entry (i, j) is n_i . v_j(c_i)
+    (a panel's own entry included as the kernel gives it); far_factor as in
+    :func:`panel_velocity`, None for the exact kernel everywhere.
+    """
+    x, nrm = panels.centroids, panels.normals
+    if far_factor is None:
+        out = np.empty((len(panels), len(sources)))
+        arrays = sources.layout_at((None, slice(None)))
+        for rows in _row_chunks(len(x), len(sources)):
+            v = exact_kernel(x[rows].T[:, :, None], *arrays)           # (3, rows, s)
+            out[rows] = np.einsum("dms,md->ms", v, nrm[rows])
+        return out
+    out = np.empty((len(panels), len(sources)))
+    for rows in _row_chunks(len(x), len(sources), _FAR_CHUNK_PAIRS):
+        xr, nr = x[rows], nrm[rows]
+        dist_sq = distance_sq(xr, sources.centroids)
+        block = inverse_cube(dist_sq)
+        block *= np.einsum("nd,nd->n", xr, nr)[:, None] - nr @ sources.centroids.T  # (c_i - c_j) . n_i
+        block *= sources.areas / FOUR_PI
+        _, i, j, exact = _tiers(dist_sq, sources.radii, far_factor)
+        block[i, j] = np.einsum("pd,pd->p", _close_pairs(xr, sources, i, j, exact), nr[i])
+        out[rows] = block
     return out

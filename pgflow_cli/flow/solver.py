@@ -5,9 +5,10 @@ that make the normal flow vanish at every centroid solve A sigma = RHS with
 
     a_ij = v_j(c_i) . n_i  (a_ii = +1/2, the outside limit),  RHS_i = -onset(c_i) . n_i,
 
-v_j being the unit-density velocity of panel j (flow.kernel). A depends only
-on the geometry, so it is LU-factorized once and every onset (one per
-vehicle) is solved against the same factors in one multi-right-hand-side call.
+v_j being the unit-density velocity of panel j (flow.kernel, whose
+panel_normal_influence builds the a_ij). A depends only on the geometry, so
+it is LU-factorized once and every onset (one per vehicle) is solved against
+the same factors in one multi-right-hand-side call.
 
 With ``ground=True`` the plane z = 0 is a wall by the method of images: every
 panel has a mirror image about z = 0 carrying the same density. Panels lying
@@ -26,9 +27,7 @@ import logging
 import numpy as np
 import scipy.linalg
 
-from .common import FOUR_PI, distance_sq, inverse_cube
-from .kernel import (_FAR_CHUNK_PAIRS, FAR_FIELD_FACTOR, Panels, _close_pairs, _kernel, _row_chunks, _tiers,
-                     induced_velocity)
+from .kernel import FAR_FIELD_FACTOR, Panels, exact_kernel, induced_velocity, panel_normal_influence
 
 log = logging.getLogger(__name__)
 
@@ -47,29 +46,6 @@ def ground_faces(triangles: np.ndarray) -> np.ndarray:
         raise ValueError(f"geometry reaches z = {triangles[..., 2].min():.6g} m below the ground "
                          "(z = 0), which is a wall when the ground is on")
     return np.all(np.abs(triangles[..., 2]) <= tol, axis=1)
-
-
-def _normal_influence(panels: Panels, sources: Panels, far_factor: float | None) -> np.ndarray:
-    """(n, s) normal velocity at panels' centroids due to unit density on each source panel."""
-    x, nrm = panels.centroids, panels.normals
-    if far_factor is None:
-        out = np.empty((len(panels), len(sources)))
-        arrays = sources._pairs((None, slice(None)))
-        for rows in _row_chunks(len(x), len(sources)):
-            v = _kernel(x[rows].T[:, :, None], *arrays)                # (3, rows, s)
-            out[rows] = np.einsum("dms,md->ms", v, nrm[rows])
-        return out
-    out = np.empty((len(panels), len(sources)))
-    for rows in _row_chunks(len(x), len(sources), _FAR_CHUNK_PAIRS):
-        xr, nr = x[rows], nrm[rows]
-        dist_sq = distance_sq(xr, sources.centroids)
-        block = inverse_cube(dist_sq)
-        block *= np.einsum("nd,nd->n", xr, nr)[:, None] - nr @ sources.centroids.T  # (c_i - c_j) . n_i
-        block *= sources.areas / FOUR_PI
-        _, i, j, exact = _tiers(dist_sq, sources.radii, far_factor)
-        block[i, j] = np.einsum("pd,pd->p", _close_pairs(xr, sources, i, j, exact), nr[i])
-        out[rows] = block
-    return out
 
 
 class PanelSolver:
@@ -106,7 +82,7 @@ class PanelSolver:
         self.panels = Panels.from_triangles(tri)
         self.sources = self.panels.concatenate(self.panels.mirrored()) if self.ground else self.panels
         n = len(self.panels)
-        influence = _normal_influence(self.panels, self.sources, far_factor)
+        influence = panel_normal_influence(self.panels, self.sources, far_factor)
         matrix = influence[:, :n] + influence[:, n:] if self.ground else influence
         matrix[np.arange(n), np.arange(n)] -= influence[np.arange(n), np.arange(n)] - 0.5
         self.matrix = matrix
@@ -200,6 +176,6 @@ class PanelSolver:
         """
         sigma = np.asarray(sigma, dtype=float)
         out = self.velocity(self.centroids, sigma, far_factor=far_factor)
-        own = _kernel(self.centroids.T, *self.panels._pairs(slice(None))).T   # (n, 3)
+        own = exact_kernel(self.centroids.T, *self.panels.layout_at(slice(None))).T  # (n, 3)
         own_normal = np.einsum("nd,nd->n", own, self.normals)
         return out + ((0.5 - own_normal) * sigma)[:, None] * self.normals
