@@ -8,9 +8,9 @@ import pytest
 import pgflow_cli.flow
 from pgflow_cli.bench import angle_deg, bench_scene
 from pgflow_cli.flow import PanelSolver, Panels
-from pgflow_cli.flow import compiled
-from pgflow_cli.flow.batched import COMPILED_ROWS, CompressedInverse, PanelField, PointInfluence, compiled_kernels, \
-    panel_blocks
+from pgflow_cli.flow import compiled, jit
+from pgflow_cli.flow.batched import COMPILED_ROWS, CompressedInverse, PanelField, PointInfluence, panel_blocks
+from pgflow_cli.flow.jit import compiled_kernels
 from pgflow_cli.flow.kernel import exact_kernel
 from pgflow_cli.guidance import Guidance, Onsets, command_velocity, stall_terms
 from pgflow_cli.scenario import GuidanceConfig
@@ -46,8 +46,6 @@ def test_the_environment_switches_the_kernels_off(monkeypatch):
 
 
 def test_without_numba_every_step_runs_in_numpy(monkeypatch, scene, caplog):
-    from pgflow_cli.flow import batched
-
     x, goals = scene.drones(3)
     expected = _numpy(monkeypatch, lambda: Guidance(scene.triangles, GuidanceConfig(solver="coupled"))
                       .commands(x, goals))
@@ -55,21 +53,19 @@ def test_without_numba_every_step_runs_in_numpy(monkeypatch, scene, caplog):
     monkeypatch.setitem(sys.modules, "numba", None)              # import numba now raises ImportError
     monkeypatch.delitem(sys.modules, "pgflow_cli.flow.compiled")
     monkeypatch.delattr(pgflow_cli.flow, "compiled")
-    batched._import_compiled.cache_clear()
+    jit.load_compiled.cache_clear()
     try:
         assert compiled_kernels() is None
         assert "unavailable" in caplog.text
         got = Guidance(scene.triangles, GuidanceConfig(solver="coupled")).commands(x, goals)
         np.testing.assert_array_equal(got, expected)
     finally:
-        batched._import_compiled.cache_clear()
+        jit.load_compiled.cache_clear()
         monkeypatch.undo()
     assert compiled_kernels() is not None
 
 
 def test_a_kernel_that_does_not_compile_leaves_numpy(monkeypatch, scene, caplog):
-    from pgflow_cli.flow import batched
-
     def fails():
         raise RuntimeError("no code for this CPU")
 
@@ -78,7 +74,7 @@ def test_a_kernel_that_does_not_compile_leaves_numpy(monkeypatch, scene, caplog)
                       .commands(x, goals))
     monkeypatch.delenv("PGFLOW_JIT", raising=False)
     monkeypatch.setattr(compiled, "warm_up", fails)
-    batched._import_compiled.cache_clear()
+    jit.load_compiled.cache_clear()
     try:
         got = Guidance(scene.triangles, GuidanceConfig(solver="coupled")).commands(x, goals)
         assert compiled_kernels() is None
@@ -86,7 +82,7 @@ def test_a_kernel_that_does_not_compile_leaves_numpy(monkeypatch, scene, caplog)
         np.testing.assert_array_equal(got, expected)
     finally:
         monkeypatch.undo()
-        batched._import_compiled.cache_clear()
+        jit.load_compiled.cache_clear()
     assert compiled_kernels() is compiled
 
 

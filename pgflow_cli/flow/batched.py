@@ -25,9 +25,6 @@ panels or points.
 
 from __future__ import annotations
 
-import functools
-import logging
-import os
 
 import numpy as np
 import scipy.sparse
@@ -35,9 +32,8 @@ import scipy.sparse.csgraph
 
 from .common import FOUR_PI, FROM_LOW, FROM_RHS, INTO_LOW, INTO_RESULT, MIN_DISTANCE_SQ
 from .elements import ground_images
+from .jit import compiled_kernels
 from .kernel import FAR_FIELD_FACTOR, QUADRATURE_FACTOR, Panels, exact_kernel
-
-log = logging.getLogger(__name__)
 
 SINGLE = np.float32
 
@@ -70,27 +66,6 @@ _OVERSAMPLING = 8
 #: side, the compiled kernels of flow.compiled do the work; above it the
 #: matrix products (BLAS) below are faster.
 COMPILED_ROWS = 16
-
-
-def compiled_kernels():
-    """The module flow.compiled, its kernels ready, or None where the environment says PGFLOW_JIT=off or they
-    cannot be compiled here (the first call of a process compiles or loads them)."""
-    if os.environ.get("PGFLOW_JIT", "").strip().lower() in ("0", "off", "false", "no"):
-        return None
-    return _import_compiled()
-
-
-@functools.lru_cache(maxsize=1)
-def _import_compiled():
-    """flow.compiled with every kernel compiled (or loaded from numba's cache) once per process, or None."""
-    try:
-        from . import compiled
-
-        compiled.warm_up()
-    except Exception as error:   # no numba, no writable place for its cache, or a kernel that does not compile here
-        log.warning("compiled kernels unavailable, every step runs in numpy: %s: %s", type(error).__name__, error)
-        return None
-    return compiled
 
 
 def body_labels(triangles: np.ndarray) -> np.ndarray:

@@ -22,7 +22,7 @@ function (its twin, which tests/test_compiled.py holds it to) in one call:
 
 The flow kernels are used for at most batched.COMPILED_ROWS vehicles per
 call: for more, the numpy path's matrix products (BLAS) are faster.
-batched.compiled_kernels() gives this module, or None where the environment
+jit.compiled_kernels() gives this module, or None where the environment
 says PGFLOW_JIT=off or numba is missing: every step then runs in numpy.
 
 Numba compiles the kernels on first use and keeps the machine code in its
@@ -523,7 +523,7 @@ def signed_distance(points, origin, columns, corner_sq, corner_dot_edge, inv_edg
 
 
 def warm_up() -> None:
-    """Compile every kernel, or load it from numba's cache, on a tiny problem (batched.compiled_kernels does,
+    """Compile every kernel, or load it from numba's cache, on a tiny problem (jit.load_compiled does,
     once per process): the set-up, not a first step, pays."""
     from .kernel import Panels
 
