@@ -27,6 +27,10 @@ INTO_LOW, INTO_RESULT = 0, 1
 COINCIDENT_SQ = 1e-12           # as guidance._COINCIDENT_SQ
 VERTICAL_SINE = 1e-3            # as guidance._VERTICAL_SINE
 
+#: numba.njit's options for every compiled kernel: machine code cached on disk; no exceptions on division by
+#: zero (inf, as numpy), so the loops vectorise.
+JIT_OPTIONS = {"cache": True, "nogil": True, "error_model": "numpy"}
+
 
 def distance_sq(x: np.ndarray, centres: np.ndarray) -> np.ndarray:
     """(m, n) squared distances by one matrix product (no (m, n, 3) temporary)."""
