@@ -1,8 +1,18 @@
 """Potential flow around triangle meshes: source panels and point elements.
 
-Pure numpy/scipy, no I/O of its own; compiled.py holds numba twins of the
-per-step hot paths (numba keeps their machine code in its cache). Fluid
-convention throughout: a positive source pushes flow away from itself.
+Pure numpy/scipy numerics; imports nothing of pgflow's outside this package.
+Fluid convention throughout: a positive source pushes flow away from itself.
+
+* kernel -- Panels, the exact triangle-source kernel and its tiered far
+  field, the panel method's influence matrix;
+* elements -- point sources and sinks, ground images;
+* solver -- PanelSolver: assemble, factorize once, solve many onsets;
+* batched -- the float32 per-step fast path (point influences, compressed
+  inverse, panel field) for many vehicles at once;
+* compiled, compiled_guidance -- numba twins of the per-step hot paths for a
+  few vehicles (numba keeps their machine code in its cache), imported only
+  through jit, which reads the PGFLOW_JIT switch;
+* common -- constants and helpers the others share (FOUR_PI among them).
 """
 
 from .common import COINCIDENT_SQ, FOUR_PI, VERTICAL_SINE
