@@ -86,13 +86,6 @@ def test_a_kernel_that_does_not_compile_leaves_numpy(monkeypatch, scene, caplog)
     assert compiled_kernels() is compiled
 
 
-def test_the_copied_constants_are_guidance_s():
-    from pgflow_cli import guidance
-
-    assert pgflow_cli.flow.COINCIDENT_SQ == guidance.COINCIDENT_SQ
-    assert pgflow_cli.flow.VERTICAL_SINE == guidance.VERTICAL_SINE
-
-
 def test_exact_velocity_is_the_kernel_for_one_pair():
     # every branch: on the panel, by an edge, beyond a vertex, far (the atanh series), below the plane
     rng = np.random.default_rng(1)

@@ -21,11 +21,12 @@ MIN_DISTANCE_SQ = 1e-12
 FROM_RHS, FROM_LOW = 0, 1
 INTO_LOW, INTO_RESULT = 0, 1
 
-#: guidance's constants, which its compiled twins bake in (flow may not import guidance; tests/test_compiled.py
-#: checks that they agree): point elements closer than this (squared, m^2: 1 micrometre) to a point give it
-#: nothing; a goal within this sine (0.06 degrees) of straight above or below has no "left" (east is taken).
-COINCIDENT_SQ = 1e-12           # as guidance._COINCIDENT_SQ
-VERTICAL_SINE = 1e-3            # as guidance._VERTICAL_SINE
+#: Point elements closer than this to a point (squared, m^2: 1 micrometre) count as at it: it gets nothing
+#: from them. Guidance and its compiled twins share it.
+COINCIDENT_SQ = 1e-12
+#: A goal within this sine (0.06 degrees) of straight above or below has no "left": the tie-break then
+#: pushes east. Guidance and its compiled twins share it.
+VERTICAL_SINE = 1e-3
 
 #: numba.njit's options for every compiled kernel: machine code cached on disk; no exceptions on division by
 #: zero (inf, as numpy), so the loops vectorise.

@@ -14,7 +14,7 @@ function (its twin, which tests/test_compiled.py holds it to) in one call:
   long), the pairs closer than that by :func:`exact_velocity` (float64,
   kernel.exact_kernel for one pair);
 * :func:`vehicle_onsets` -- guidance's vehicles' sources on each other
-  (guidance._Onsets for a few vehicles);
+  (guidance.Onsets for a few vehicles);
 * :func:`coupled_flow` -- guidance's whole coupled flow from these, in one call.
 
 It also holds the kernels of flow.compiled_guidance (the command law's two
@@ -317,7 +317,7 @@ def coupled_flow(x, goals, radii, target_strength, vehicle_strength, ground, mir
 
 @numba.njit(**JIT_OPTIONS)
 def vehicle_onsets(x, radii, vehicle_strength, ground):
-    """(strengths (n, n), flow (n, 3)): guidance._Onsets._interact_direct for vehicles x (n, 3), radii (n,).
+    """(strengths (n, n), flow (n, 3)): guidance.Onsets._interact_direct for vehicles x (n, 3), radii (n,).
 
     strengths[k, j] = vehicle_strength / max(d_kj, r_k + r_j)^3 (0 on the
     diagonal); flow[k] is the velocity of those sources (and their ground

@@ -105,7 +105,7 @@ def _to_box(point, box):
 
 @numba.njit(**JIT_OPTIONS)
 def near_bodies(points, boxes, normals, offsets, starts, reach):
-    """(m, B) bool: whether point i (of points (m, 3)) may be within reach of body b, as _SurfaceGuard screens.
+    """(m, B) bool: whether point i (of points (m, 3)) may be within reach of body b, as guidance's surface guard screens.
 
     Within reach of the body's box (boxes (B, 2, 3)) and of its hull planes
     (geometry.HullBounds: unit normals (3, P), offsets (P,), body b's planes

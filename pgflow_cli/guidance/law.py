@@ -34,10 +34,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pgflow_cli.flow import ground_faces, ground_images
+from pgflow_cli.flow import COINCIDENT_SQ, FOUR_PI, VERTICAL_SINE, ground_faces, ground_images
 from pgflow_cli.flow.batched import COMPILED_ROWS, SINGLE, compiled_kernels
 from pgflow_cli.guidance.build import BlasThreads, cached_response, solver_method
-from pgflow_cli.guidance.onsets import COINCIDENT_SQ, FOUR_PI, Onsets
+from pgflow_cli.guidance.onsets import Onsets
 from pgflow_cli.guidance.responses import box_distance
 from pgflow_cli.scenario import Drone, GuidanceConfig
 
@@ -52,10 +52,6 @@ log = logging.getLogger(__name__)
 
 _UP = np.array([0.0, 0.0, 1.0])
 _EAST = np.array([1.0, 0.0, 0.0])
-
-#: A goal within this sine (0.06 degrees) of straight above or below has no
-#: "left": the tie-break then pushes east.
-VERTICAL_SINE = 1e-3
 
 
 def standoff(scenario: "Scenario") -> float:

@@ -18,17 +18,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pgflow_cli.flow import ground_images
+from pgflow_cli.flow import COINCIDENT_SQ, FOUR_PI, ground_images
 from pgflow_cli.flow.batched import SINGLE, compiled_kernels
 
 if TYPE_CHECKING:
     from pgflow_cli.scenario import GuidanceConfig
-
-FOUR_PI = 4.0 * np.pi
-
-#: Point elements closer than this to a point (squared, m^2: 1 micrometre)
-#: count as at it: it gets nothing from them.
-COINCIDENT_SQ = 1e-12
 
 #: Squared separations from a matrix product carry about this many units of
 #: round-off of the largest |x|^2 (a few additions of terms of that size).

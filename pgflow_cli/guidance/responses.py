@@ -34,10 +34,10 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
 
-from pgflow_cli.flow import FAR_FIELD_FACTOR, PanelSolver, Panels, ground_images, point_source_normal_influence
+from pgflow_cli.flow import (FAR_FIELD_FACTOR, FOUR_PI, PanelSolver, Panels, ground_images,
+                             point_source_normal_influence)
 from pgflow_cli.flow.batched import (SINGLE, CompressedInverse, NearPairs, PanelField, PointInfluence, body_labels,
                                      compiled_kernels, panel_blocks)
-from pgflow_cli.guidance.onsets import FOUR_PI
 
 if TYPE_CHECKING:
     from pgflow_cli.guidance.onsets import Onsets
