@@ -216,7 +216,8 @@ def sim(
 
     from pgflow_cli.guidance import Guidance
     from pgflow_cli.logs import LogError, read_log, read_meshes
-    from pgflow_cli.replay import flight_report, plot_flight, stored_scenario
+    from pgflow_cli.plots import plot_flight
+    from pgflow_cli.report import flight_report, stored_scenario
     from pgflow_cli.scenario import ScenarioError, load_scene
     from pgflow_cli.sim import run_sim
 
@@ -284,8 +285,9 @@ def replay(
     from rich.console import Console
 
     from pgflow_cli.logs import LogError, read_log, read_meshes
-    from pgflow_cli.replay import animate_flight, flight_report, plot_flight, stored_scenario
-    from pgflow_cli.replay import resimulate as resimulate_flight
+    from pgflow_cli.plots import animate_flight, plot_flight
+    from pgflow_cli.report import flight_report, stored_scenario
+    from pgflow_cli.report import resimulate as resimulate_flight
 
     try:
         flight = read_log(log_csv)
@@ -391,7 +393,7 @@ def fly(
     from pgflow_cli.guidance import Guidance
     from pgflow_cli.logs import LogError, read_log, read_meshes
     from pgflow_cli.natnet import NatNetClient
-    from pgflow_cli.replay import flight_report
+    from pgflow_cli.report import flight_report
     from pgflow_cli.safety import PreflightRefused, check_plan
     from pgflow_cli.tello import TelloError, TelloFleet
 

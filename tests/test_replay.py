@@ -11,7 +11,8 @@ from pgflow_cli.cli import app
 from pgflow_cli.geometry import box
 from pgflow_cli.logs import MeshRecord, read_events, read_log, read_meshes, start_log
 from pgflow_cli.loop import MissionConfig, State, TickRecord
-from pgflow_cli.replay import ANIMATION_FPS, animate_flight, flight_report, plot_flight, stored_scenario
+from pgflow_cli.plots import ANIMATION_FPS, animate_flight, plot_flight
+from pgflow_cli.report import flight_report, stored_scenario
 from pgflow_cli.scenario import Scenario
 from pgflow_cli.sim import run_sim
 

@@ -74,7 +74,7 @@ def test_unwritable_out_dir_exits_2(tmp_path):
 
 def test_resimulate_finds_a_tampered_command(tmp_path):
     from pgflow_cli.guidance import Guidance
-    from pgflow_cli.replay import resimulate, stored_scenario
+    from pgflow_cli.report import resimulate, stored_scenario
 
     _, folder = run(tmp_path)
     guidance = Guidance.from_scenario(stored_scenario(folder))

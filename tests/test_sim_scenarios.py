@@ -10,7 +10,7 @@ from pgflow_cli.cli import app
 from pgflow_cli.geometry import ClearanceField
 from pgflow_cli.logs import read_events, read_log, read_meshes
 from pgflow_cli.loop import State
-from pgflow_cli.replay import resimulate, stored_scenario
+from pgflow_cli.report import resimulate, stored_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 NAMES = sorted(path.stem for path in SCENARIOS.glob("*.yaml"))

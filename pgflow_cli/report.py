@@ -1,15 +1,15 @@
-"""What a flight log says: the flight report, plots, an animation, re-simulation.
+"""What a flight log says: the flight report, the re-simulation of its commands, its scenario.
 
 Everything here works from a log folder alone (see :mod:`pgflow_cli.logs`):
 the report is recomputed from ``log.csv`` with the building meshes stored
 beside it, with the same contact rules the loop applied while flying
 (:func:`pgflow_cli.loop.contacts`), so ``pgflow sim`` and ``pgflow replay``
-print the same report for the same run.
+print the same report for the same run.  Pure numpy: the figures of a flight
+are in :mod:`pgflow_cli.plots`.
 """
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Sequence
@@ -17,18 +17,12 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 
 from pgflow_cli.loop import GUIDED_STATES, STATE_NAMES, State, contacts
-from pgflow_cli.logs import FlightLog, LogError, MeshRecord
+from pgflow_cli.logs import FlightLog, LogError
 
 if TYPE_CHECKING:
     from pgflow_cli.loop import GuidanceLaw
     from pgflow_cli.scenario import Scenario
 
-log = logging.getLogger(__name__)
-
-ANIMATION_FPS = 10           # frames per second of flight shown, and played
-ANIMATION_MAX_FRAMES = 300   # longer flights are sampled more sparsely (a GIF stays a few MB)
-ANIMATION_DPI = 80
-PLOT_DPI = 120
 _GUIDED_CODES = tuple(STATE_NAMES.index(name) for name in sorted(GUIDED_STATES))
 
 
@@ -166,117 +160,3 @@ def stored_scenario(folder: Path) -> "Scenario":
     except (yaml.YAMLError, ValidationError, TypeError) as exc:
         first = str(exc).splitlines()[0]
         raise LogError(f"{path}: not a valid scenario ({first})") from None
-
-
-# ------------------------------------------------------------------------ plots
-
-def _figure(scenario: "Scenario | None", meshes: Sequence[MeshRecord], title: str, dpi: int):
-    from matplotlib.figure import Figure
-
-    from pgflow_cli.plots import draw_scene, drone_colors
-
-    figure = Figure(figsize=(12, 6), layout="constrained", dpi=dpi)
-    ax_top, ax_side = figure.subplots(1, 2)
-    colors = draw_scene(ax_top, ax_side, meshes, scenario)
-    figure.suptitle(title)
-    return figure, ax_top, ax_side, colors, drone_colors
-
-
-def plot_flight(flight: FlightLog, meshes: Sequence[MeshRecord], scenario: "Scenario | None",
-                path: str | Path) -> Path:
-    """Top and side view of the flown paths over the buildings (the paper's figure style); PNG."""
-    figure, ax_top, ax_side, colors, drone_colors = _figure(scenario, meshes, _title(flight, scenario), PLOT_DPI)
-    colors = colors or drone_colors(flight.setup.names)
-    p = flight.positions
-    for i, name in enumerate(flight.setup.names):
-        for ax, (a, b) in ((ax_top, (0, 1)), (ax_side, (0, 2))):
-            ax.plot(p[:, i, a], p[:, i, b], "-", color=colors[name], linewidth=1.6)
-            ax.plot(p[-1:, i, a], p[-1:, i, b], "s", color=colors[name], markersize=5)
-        if flight.setup.follow[i] is not None:
-            ax_top.plot(flight.goals[:, i, 0], flight.goals[:, i, 1], ":", color="goldenrod", linewidth=1)
-            ax_side.plot(flight.goals[:, i, 0], flight.goals[:, i, 2], ":", color="goldenrod", linewidth=1)
-    for ax in (ax_top, ax_side):
-        ax.autoscale_view()
-    path = Path(path)
-    figure.savefig(path)
-    return path
-
-
-def _title(flight: FlightLog, scenario: "Scenario | None") -> str:
-    name = scenario.name if scenario is not None else flight.folder.name
-    t_end = float(flight.t[-1]) if len(flight.t) else 0.0
-    return f"{name}: {flight.setup.source} log, {t_end:.1f} s"
-
-
-def animate_flight(flight: FlightLog, meshes: Sequence[MeshRecord], scenario: "Scenario | None",
-                   path: str | Path) -> Path:
-    """An animation of the flight: GIF (always) or MP4 (needs ffmpeg); raises ValueError otherwise.
-
-    The scene is drawn once and each frame only redraws the drones (blitting),
-    so a minute of flight takes seconds, not minutes.
-    """
-    import shutil
-
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-
-    path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix not in (".gif", ".mp4"):
-        raise ValueError(f"{path}: the animation must be a .gif or an .mp4 file")
-    ffmpeg = shutil.which("ffmpeg") if suffix == ".mp4" else None
-    if suffix == ".mp4" and ffmpeg is None:
-        raise ValueError(f"{path}: MP4 needs ffmpeg, which is not installed; write a .gif instead")
-    if len(flight.t) == 0:
-        raise ValueError(f"{flight.folder}: the log has no complete tick to animate")
-
-    figure, ax_top, ax_side, colors, drone_colors = _figure(scenario, meshes, _title(flight, scenario),
-                                                            ANIMATION_DPI)
-    colors = colors or drone_colors(flight.setup.names)
-    canvas = FigureCanvasAgg(figure)
-    stride = max(1, round(flight.setup.rate_hz / ANIMATION_FPS))
-    frames = np.arange(0, len(flight.t), stride)
-    if len(frames) > ANIMATION_MAX_FRAMES:
-        frames = np.linspace(0, len(flight.t) - 1, ANIMATION_MAX_FRAMES).round().astype(int)
-    p = flight.positions
-    moving = []
-    for name in flight.setup.names:
-        for ax in (ax_top, ax_side):
-            trail, = ax.plot([], [], "-", color=colors[name], linewidth=1.4, animated=True)
-            head, = ax.plot([], [], "o", color=colors[name], markersize=7, markeredgecolor="black", animated=True)
-            moving.append((trail, head))
-    clock = ax_top.text(0.02, 0.97, "", transform=ax_top.transAxes, va="top", animated=True)
-    canvas.draw()
-    figure.set_layout_engine("none")          # the layout is settled: frames must not move the axes
-    background = canvas.copy_from_bbox(figure.bbox)
-
-    def render(k: int) -> np.ndarray:
-        canvas.restore_region(background)
-        for index, (trail, head) in enumerate(moving):
-            i, (a, b) = index // 2, ((0, 1), (0, 2))[index % 2]
-            trail.set_data(p[:k + 1, i, a], p[:k + 1, i, b])
-            head.set_data(p[k:k + 1, i, a], p[k:k + 1, i, b])
-            figure.draw_artist(trail)
-            figure.draw_artist(head)
-        clock.set_text(f"t = {flight.t[k]:.1f} s")
-        figure.draw_artist(clock)
-        return np.asarray(canvas.buffer_rgba())[..., :3].copy()
-
-    if suffix == ".gif":
-        from PIL import Image
-
-        images = [Image.fromarray(render(k)) for k in frames]
-        images[0].save(path, save_all=True, append_images=images[1:], duration=round(1000 / ANIMATION_FPS), loop=0)
-        return path
-    import subprocess
-
-    height, width = render(0).shape[:2]
-    command = [ffmpeg, "-loglevel", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{width}x{height}",
-               "-r", str(ANIMATION_FPS), "-i", "-", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2",
-               "-pix_fmt", "yuv420p", str(path)]
-    with subprocess.Popen(command, stdin=subprocess.PIPE) as encoder:
-        for k in frames:
-            encoder.stdin.write(render(k).tobytes())
-        encoder.stdin.close()
-        if encoder.wait() != 0:
-            raise ValueError(f"{path}: ffmpeg failed (exit {encoder.returncode})")
-    return path
