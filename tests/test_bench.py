@@ -8,7 +8,7 @@ from rich.console import Console
 
 from pgflow_cli.bench import (BLOCK_SIZE_M, CLEARANCE_M, FLIGHT_BAND_M, PITCH_M, TOWER_SHAPE, ReferenceGuidance,
                               angle_deg, bench_scene, gemm_gflops, grid_centers, run_bench)
-from pgflow_cli.cli import _bench_tables
+from pgflow_cli.cli.render import bench_tables
 from pgflow_cli.flow import PanelSolver, point_source_velocity, source_triangle_velocity
 from pgflow_cli.guidance import Guidance
 from pgflow_cli.scenario import GuidanceConfig
@@ -123,7 +123,7 @@ def test_bench_runs_tiny_cases(tiny_report):
 
 def test_bench_report_renders_as_tables_and_json(tiny_report):
     console = Console(record=True, width=200)
-    for table in _bench_tables(tiny_report):
+    for table in bench_tables(tiny_report):
         console.print(table)
     text = console.export_text()
     for r in tiny_report.cases:

@@ -1,0 +1,34 @@
+"""`pgflow bench`: one guidance step timed against the paper's algorithm, printed as tables or JSON."""
+
+from __future__ import annotations
+
+import typer
+
+from pgflow_cli.cli.render import BENCH_WIDTH, bench_tables
+
+
+def bench(
+    quick: bool = typer.Option(False, "--quick", help="fewer repeats and a small reference budget: under a minute"),
+    json_out: bool = typer.Option(False, "--json", help="print the results as one JSON object instead of tables"),
+) -> None:
+    """Time one guidance step for 1-100 drones among 1-10 buildings against the paper's algorithm, and the scale mode.
+
+    Scenes are generated from a fixed seed; the full run takes a few minutes.
+    """
+    import json
+
+    from rich.console import Console
+
+    from pgflow_cli.bench import run_bench
+
+    errors = Console(stderr=True)
+    with errors.status("bench") as status:
+        report = run_bench(quick=quick, progress=lambda message: status.update(f"bench: {message}"))
+    if json_out:
+        typer.echo(json.dumps(report.as_dict(), indent=2))
+        return
+    console = Console()
+    if not console.is_terminal:
+        console = Console(width=max(console.width, BENCH_WIDTH))     # files and pipes: the tables unwrapped
+    for table in bench_tables(report):
+        console.print(table)

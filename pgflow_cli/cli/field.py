@@ -1,0 +1,295 @@
+"""`pgflow fly`, `pgflow mocap` and `pgflow arena`: real drones, the motion-capture stream, and their loopback stand-in."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from pgflow_cli.cli.errors import EXIT_FLIGHT_FAILED, EXIT_OK, exit_on, fail, reason
+from pgflow_cli.cli.render import (fly_loop_summary, mocap_rows, mocap_table, plan_table, preflight_summary,
+                                   progress_bar, report_tables, xyz)
+
+#: The NatNet versions `pgflow arena` can stream, by their --natnet spelling.
+NATNET_VERSIONS = {"3.0": (3, 0), "4.1": (4, 1)}
+
+
+def _load_scene(scenario: Path):
+    from pgflow_cli.scenario import ScenarioError, load_scene
+
+    with exit_on(ScenarioError):
+        return load_scene(scenario)
+
+
+def _aborted(exc: BaseException) -> str:
+    """Why a flight stopped with an exception: an OS error's text, else the error's type and message."""
+    return reason(exc) if isinstance(exc, OSError) else f"{type(exc).__name__}: {exc}"
+
+
+def fly(
+    scenario: Path = typer.Argument(..., metavar="SCENARIO", help="the scenario YAML file"),
+    yes: bool = typer.Option(False, "--yes", "-y", help="take off without asking (pre-flight still runs)"),
+    dry_run: bool = typer.Option(False, "--dry-run",
+                                 help="run the whole loop on live mocap without taking off or sending rc"),
+    out: Path = typer.Option(Path("logs"), "--out", metavar="DIR", help="the log folder goes under this folder"),
+    duration: Optional[float] = typer.Option(None, "--duration", metavar="S", min=0,
+                                             help="flight time, then every drone lands "
+                                                  "(default: the scenario's fly.duration_s)"),
+) -> None:
+    """Fly real Tellos with OptiTrack mocap through the 40 Hz loop (or rehearse against `pgflow arena`).
+
+    Pre-flight checks the mocap and every Tello, shows the plan and asks (unless --yes).
+    In flight, Ctrl-C once lands every drone, twice sends emergency. The log replays with
+    `pgflow replay`. Exits 0 when every drone finished, 1 when the flight failed, 2 for bad
+    input or a refused pre-flight (nothing took off).
+    """
+    import os
+    import shlex
+    import sys
+
+    from rich.console import Console
+
+    from pgflow_cli.fly import preflight, run_fly
+    from pgflow_cli.guidance import Guidance
+    from pgflow_cli.logs import LogError, read_log, read_meshes
+    from pgflow_cli.natnet import NatNetClient
+    from pgflow_cli.report import flight_report
+    from pgflow_cli.safety import PreflightRefused, check_plan
+    from pgflow_cli.tello import TelloError, TelloFleet
+
+    scene = _load_scene(scenario)
+    plan = scene.scenario
+    refusals = check_plan(plan)
+    if refusals:
+        fail(f"{scenario}: {PreflightRefused(refusals)}")
+    with exit_on(OSError, f"{out}: cannot write logs there: "):
+        out.mkdir(parents=True, exist_ok=True)
+        if not os.access(out, os.W_OK):
+            raise PermissionError(f"{out} is not writable")
+    # the panel solve is factorized here, before anything takes off
+    guidance = Guidance.from_scenario(plan)
+    errors = Console(stderr=True)
+    mocap = plan.arena.mocap
+    with exit_on(OSError, f"{scenario}: arena.mocap: cannot listen on {mocap.local} "
+                          f"({'multicast ' + mocap.group if mocap.multicast else 'unicast'}): "):
+        client = NatNetClient.from_mocap(mocap)
+    fleet = None
+    try:
+        with exit_on((ValueError, TelloError), f"{scenario}: drones: "):
+            fleet = TelloFleet.from_scenario(plan)
+        errors.print(f"pre-flight: mocap {mocap.server}:{mocap.command_port}, "
+                     f"{len(plan.drones)} Tellos ...", highlight=False)
+        try:
+            with exit_on(PreflightRefused, f"{scenario}: "):
+                pre = preflight(plan, client, fleet)
+        except KeyboardInterrupt:
+            fail("interrupted during pre-flight: nothing took off")
+        console = Console()
+        console.print(plan_table(plan, pre))
+        console.print(preflight_summary(plan, pre, duration), highlight=False)
+        if dry_run:
+            console.print("[yellow]dry run[/]: the loop runs on live mocap; nothing takes off, no rc is sent")
+        elif not yes:
+            try:
+                confirmed = typer.confirm(f"Take off {len(plan.drones)} drones?", default=False)
+            except (typer.Abort, KeyboardInterrupt, EOFError):
+                confirmed = False
+            if not confirmed:
+                fail("not confirmed: nothing took off")
+        total = plan.fly.duration_s if duration is None else duration
+        progress = progress_bar("fly", errors)
+        with exit_on(Exception, "flight aborted, every drone was sent land: ", code=EXIT_FLIGHT_FAILED,
+                     describe=_aborted):
+            with progress:
+                task = progress.add_task(plan.name, total=total)
+                run = run_fly(plan, client, fleet, meshes=scene.meshes, duration_s=duration, dry_run=dry_run,
+                              out_dir=out, command_line=shlex.join(sys.argv), preflight_result=pre,
+                              guidance=guidance, on_tick=lambda t: progress.update(task, completed=t))
+    finally:
+        if fleet is not None:
+            fleet.close()
+        client.close()
+    with exit_on(LogError, f"{run.folder}: cannot read the flight log back: ", code=EXIT_FLIGHT_FAILED):
+        flight = read_log(run.folder)
+        report = flight_report(flight, read_meshes(run.folder))
+    for renderable in report_tables(report):
+        console.print(renderable)
+    console.print(fly_loop_summary(run.summary), highlight=False)
+    console.print(f"log: {run.folder / 'log.csv'}", highlight=False, soft_wrap=True)
+    if run.failed:
+        console.print(f"[red]flight stopped[/]: {run.outcome}", highlight=False)
+        raise typer.Exit(EXIT_FLIGHT_FAILED)
+    if dry_run:
+        console.print("dry run complete: nothing flew")
+        raise typer.Exit(EXIT_OK)
+    raise typer.Exit(EXIT_OK if report.success else EXIT_FLIGHT_FAILED)
+
+
+def _option_problem(exc) -> str:
+    """A mocap setting pydantic refused, named as the option that gave it: ``--up-axis: Input should be ...``."""
+    error = exc.errors()[0]
+    key = "--" + str(error["loc"][0]).replace("_", "-") if error["loc"] else "mocap"
+    return f"{key}: {error['msg']}"
+
+
+def _silence(stats, info) -> str:
+    """Why no frame was decoded: frames of unknown version, no answer at all, or an answer without frames."""
+    if stats.frames_without_version:
+        return "frames arrive but the server did not answer CONNECT, so their NatNet version is unknown"
+    if info is None:
+        return "no answer and no frames"
+    return f"{info.app_name} answered but sent no frames"
+
+
+def mocap(
+    scenario: Optional[Path] = typer.Argument(None, metavar="[SCENARIO]",
+                                              help="take the mocap settings and drone names from this scenario"),
+    server: Optional[str] = typer.Option(None, "--server", metavar="IP", help="Motive's address"),
+    local: Optional[str] = typer.Option(None, "--local", metavar="IP",
+                                        help="this computer's address on the mocap network"),
+    multicast: Optional[bool] = typer.Option(None, "--multicast/--unicast",
+                                             help="how Motive streams (default: the scenario's, else multicast)"),
+    up_axis: Optional[str] = typer.Option(None, "--up-axis", metavar="y|z", help="Motive's up axis (default: y)"),
+    command_port: Optional[int] = typer.Option(None, "--command-port", metavar="PORT",
+                                               help="NatNet command port (default: 1510)"),
+    data_port: Optional[int] = typer.Option(None, "--data-port", metavar="PORT",
+                                            help="NatNet multicast data port (default: 1511)"),
+    duration: Optional[float] = typer.Option(None, "--duration", metavar="S", min=0,
+                                             help="listen this long (default: until Ctrl-C)"),
+    as_json: bool = typer.Option(False, "--json", help="at the end, print one JSON list of the rigid bodies (ENU)"),
+) -> None:
+    """Show what the motion-capture system streams, live: rigid bodies, ENU positions, tracking, rates.
+
+    Exits 0 when rigid bodies were received, 2 when nothing arrived within the duration or the input is bad.
+    """
+    import json
+    import time
+
+    from pydantic import ValidationError
+    from rich.console import Console
+    from rich.live import Live
+
+    from pgflow_cli.natnet import NatNetClient
+    from pgflow_cli.scenario import Mocap
+
+    settings: dict = {}
+    drones: dict[int, str] = {}
+    if scenario is not None:
+        plan = _load_scene(scenario).scenario
+        drones = {d.rigid_body: d.name for d in plan.drones if d.rigid_body is not None}
+        if plan.arena.mocap is not None:
+            settings = plan.arena.mocap.model_dump()
+    overrides = {"server": server, "local": local, "multicast": multicast, "up_axis": up_axis,
+                 "command_port": command_port, "data_port": data_port}
+    settings.update({key: value for key, value in overrides.items() if value is not None})
+    if "server" not in settings:
+        fail("mocap: give --server IP, or a SCENARIO with an arena.mocap block")
+    with exit_on(ValidationError, "mocap: ", describe=_option_problem):
+        link = Mocap(**settings)
+    where = f"{link.server}:{link.command_port} ({'multicast ' + link.group if link.multicast else 'unicast'})"
+    with exit_on(OSError, f"mocap: cannot listen on {link.local} for {where}: "):
+        client = NatNetClient.from_mocap(link)
+    screen = Console(stderr=as_json)
+    live = Live(console=screen, auto_refresh=False, transient=as_json) if screen.is_terminal else None
+    t0 = time.monotonic()
+    title = f"mocap {where}"
+    with client:
+        try:
+            if live is not None:
+                live.start()
+            refresh_s = 0.25
+            while duration is None or time.monotonic() - t0 < duration:
+                left = refresh_s if duration is None else t0 + duration - time.monotonic()
+                time.sleep(max(0.0, min(refresh_s, left)))
+                if live is not None:
+                    live.update(mocap_table(mocap_rows(client.latest(), drones), drones, title), refresh=True)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            if live is not None:
+                live.stop()
+        elapsed = time.monotonic() - t0
+        stats, info, rows = client.stats(), client.server_info, mocap_rows(client.latest(), drones)
+    if stats.frames_received == 0:
+        fail(f"mocap: {where}: {_silence(stats, info)} within {elapsed:.1f} s (is Motive streaming to this address?)")
+    if not rows:
+        fail(f"mocap: {where}: {stats.frames_received} frames in {elapsed:.1f} s but no rigid bodies "
+             "(enable rigid bodies in Motive's streaming settings)")
+    missing = sorted(set(drones) - {row["id"] for row in rows})
+    for body in missing:
+        typer.echo(f"warning: {drones[body]}'s rigid body {body} is not streamed", err=True)
+    if as_json:
+        typer.echo(json.dumps(rows))
+    elif live is None:
+        Console().print(mocap_table(rows, drones, f"{title}: {stats.frames_received} frames in {elapsed:.1f} s"))
+
+
+def arena(
+    scenario: Path = typer.Argument(..., metavar="SCENARIO",
+                                    help="a scenario whose mocap and Tello addresses are 127.0.0.x"),
+    duration: Optional[float] = typer.Option(None, "--duration", metavar="S", min=0,
+                                             help="run this long (default: until Ctrl-C)"),
+    natnet: str = typer.Option("3.0", "--natnet", metavar="3.0|4.1", help="NatNet version of the mocap stream"),
+    rate: float = typer.Option(120.0, "--rate", metavar="HZ", min=1, help="mocap frame rate"),
+    takeoff_s: float = typer.Option(2.0, "--takeoff-s", metavar="S", min=0.01,
+                                    help="how long a fake Tello takes to climb on take-off"),
+    yaw: float = typer.Option(0.0, "--yaw", metavar="DEG", help="heading of every fake Tello, CCW from east"),
+    mocap_drop: Optional[list[str]] = typer.Option(
+        None, "--mocap-drop", metavar="NAME@T", help="mocap stops tracking NAME T s after its take-off (repeatable)"),
+    silent: Optional[list[str]] = typer.Option(None, "--silent", metavar="NAME",
+                                               help="this fake Tello never answers (repeatable)"),
+    push: Optional[list[str]] = typer.Option(
+        None, "--push", metavar="NAME@T:DX,DY,DZ",
+        help="displace NAME by (DX, DY, DZ) m T s after its take-off (repeatable)"),
+) -> None:
+    """A virtual arena on loopback: a Motive-like NatNet server and one fake Tello per drone.
+
+    It impersonates exactly the scenario's addresses (all must be 127.0.0.x), so
+    `pgflow fly SCENARIO --yes` in another terminal rehearses the real flight end to end.
+    Runs until Ctrl-C or --duration. Exits 0, or 2 for bad input.
+    """
+    import signal
+    import threading
+    import time
+
+    from pgflow_cli.arena import ArenaError, ArenaFaults, VirtualArena, parse_mocap_drop, parse_push
+
+    plan = _load_scene(scenario).scenario
+    if natnet not in NATNET_VERSIONS:
+        fail(f"--natnet {natnet!r}: expected 3.0 or 4.1")
+    with exit_on(ArenaError, f"{scenario}: "), \
+            exit_on(OSError, f"{scenario}: cannot bind the arena's addresses (", "): is another pgflow arena running?"):
+        faults = ArenaFaults(mocap_drops=tuple(parse_mocap_drop(text) for text in mocap_drop or ()),
+                             silent=frozenset(silent or ()), pushes=tuple(parse_push(text) for text in push or ()))
+        virtual = VirtualArena(plan, natnet_version=NATNET_VERSIONS[natnet], rate_hz=rate, takeoff_s=takeoff_s,
+                               yaw_deg=yaw, faults=faults)
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    mocap = plan.arena.mocap
+    with virtual:
+        stream = f"multicast {mocap.group}:{mocap.data_port}" if mocap.multicast else "unicast"
+        typer.echo(f"virtual arena {plan.name}: Motive-like NatNet {natnet} server on "
+                   f"{mocap.server}:{mocap.command_port} ({stream}, {rate:g} Hz, up axis {mocap.up_axis})")
+        for drone in plan.drones:
+            position, _ = virtual.fakes[drone.name].pose()
+            typer.echo(f"  {drone.name}: fake Tello {drone.tello.ip}:8889, rigid body {drone.rigid_body}, "
+                       f"landed at {xyz(position)}")
+        typer.echo(f"fly them from another terminal:  pgflow fly {scenario} --yes")
+        typer.echo("Ctrl-C stops the arena." if duration is None else f"the arena stops after {duration:g} s.")
+        modes = virtual.modes()
+        try:
+            while not stop.is_set() and (duration is None or time.monotonic() - virtual.started < duration):
+                stop.wait(0.1)
+                for at, note in virtual.notes():
+                    typer.echo(f"[{at:7.2f} s] {note}")
+                now_modes = virtual.modes()
+                for name, mode in now_modes.items():
+                    if mode != modes[name]:
+                        typer.echo(f"[{time.monotonic() - virtual.started:7.2f} s] {name}: {modes[name]} -> {mode}")
+                modes = now_modes
+        except KeyboardInterrupt:
+            pass
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+        typer.echo("arena closed: " + ", ".join(f"{name} {mode}" for name, mode in virtual.modes().items()))

@@ -1,0 +1,117 @@
+"""`pgflow sim` and `pgflow replay`: a simulated flight, and any flight read back from its log folder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from pgflow_cli.cli.errors import EXIT_FLIGHT_FAILED, EXIT_OK, exit_on, fail
+from pgflow_cli.cli.render import progress_bar, report_tables, resimulation, sim_timing
+
+
+def sim(
+    scenario: Path = typer.Argument(..., metavar="SCENARIO", help="the scenario YAML file"),
+    duration: Optional[float] = typer.Option(None, "--duration", metavar="S", min=0,
+                                             help="longest flight in simulated seconds [default: the scenario's sim.duration_s]"),
+    seed: Optional[int] = typer.Option(None, "--seed", metavar="N", help="noise seed [default: the scenario's sim.seed]"),
+    out: Path = typer.Option(Path("logs"), "--out", metavar="DIR", help="the log folder goes under this folder"),
+    realtime: bool = typer.Option(False, "--realtime", help="pace the loop to the wall clock, as fly does"),
+    plot: Optional[Path] = typer.Option(None, "--plot", metavar="FILE.png",
+                                        help="draw the flown paths (top and side view) into this PNG"),
+) -> None:
+    """Simulate the flight through the 40 Hz loop, write a log folder and print the flight report.
+
+    Exits 0 when every drone finished without collision or geofence breach, 1 otherwise, 2 for bad input.
+    """
+    import shlex
+    import sys
+    import time
+
+    from rich.console import Console
+
+    from pgflow_cli.guidance import Guidance
+    from pgflow_cli.logs import LogError, read_log, read_meshes
+    from pgflow_cli.plots import plot_flight
+    from pgflow_cli.report import flight_report, stored_scenario
+    from pgflow_cli.scenario import ScenarioError, load_scene
+    from pgflow_cli.sim import run_sim
+
+    started = time.perf_counter()
+    # the inner block answers first: a ScenarioError (a ValueError) names its own file and line;
+    # any other ValueError is a guidance block the law refuses (e.g. a vertical free stream over the ground)
+    with exit_on(ValueError, f"{scenario}: guidance: "), exit_on(ScenarioError):
+        scene = load_scene(scenario)
+        guidance = Guidance.from_scenario(scene.scenario)
+    total = scene.scenario.sim.duration_s if duration is None else duration
+    progress = progress_bar("sim", Console(stderr=True))
+    with exit_on((OSError, LogError), f"{out}: cannot write the log: "):
+        with progress:
+            task = progress.add_task(scene.scenario.name, total=total)
+            run = run_sim(scene.scenario, scene.meshes, duration_s=duration, seed=seed, out_dir=out,
+                          realtime=realtime, command_line=shlex.join(sys.argv), guidance=guidance,
+                          on_tick=lambda t: progress.update(task, completed=t))
+        flight = read_log(run.folder)
+        report = flight_report(flight, read_meshes(run.folder))
+    console = Console()
+    for renderable in report_tables(report):
+        console.print(renderable)
+    console.print(f"log: {run.folder / 'log.csv'}", highlight=False, soft_wrap=True)
+    console.print(sim_timing(run.result, scene.scenario.guidance.rate_hz, time.perf_counter() - started, realtime),
+                  highlight=False, soft_wrap=True)
+    if plot is not None:
+        with exit_on((OSError, ValueError), f"{plot}: cannot write the plot: "):
+            plot_flight(flight, read_meshes(run.folder), stored_scenario(run.folder), plot)
+        console.print(f"plot written to {plot}", highlight=False)
+    raise typer.Exit(EXIT_OK if report.success else EXIT_FLIGHT_FAILED)
+
+
+def replay(
+    log_csv: Path = typer.Argument(..., metavar="LOG.csv", help="log.csv of a sim or fly log folder (or the folder)"),
+    plot: Optional[Path] = typer.Option(None, "--plot", metavar="FILE.png",
+                                        help="draw the flown paths (top and side view) into this PNG"),
+    animate: Optional[Path] = typer.Option(None, "--animate", metavar="FILE.gif|.mp4",
+                                           help="write an animation of the flight (MP4 needs ffmpeg)"),
+    resimulate: bool = typer.Option(False, "--resimulate",
+                                    help="recompute the guidance from the logged poses and compare with the logged commands"),
+) -> None:
+    """Report, plot, animate or re-simulate a flight from its log folder alone.
+
+    Damaged rows are skipped with a warning. Exits 0 when the log could be read, 2 when it cannot.
+    """
+    from rich.console import Console
+
+    from pgflow_cli.logs import LogError, read_log, read_meshes
+    from pgflow_cli.plots import animate_flight, plot_flight
+    from pgflow_cli.report import flight_report, stored_scenario
+    from pgflow_cli.report import resimulate as resimulate_flight
+
+    with exit_on(LogError):
+        flight = read_log(log_csv)
+        meshes = read_meshes(flight.folder)
+    for warning in flight.warnings:
+        typer.echo(f"warning: {warning}", err=True)
+    console = Console()
+    for renderable in report_tables(flight_report(flight, meshes)):
+        console.print(renderable)
+    scenario = None
+    if plot is not None or animate is not None or resimulate:
+        try:
+            scenario = stored_scenario(flight.folder)
+        except LogError as exc:
+            typer.echo(f"warning: {exc}", err=True)
+    outputs = [(path, draw) for path, draw in ((plot, plot_flight), (animate, animate_flight)) if path is not None]
+    for path, draw in outputs:
+        with exit_on((OSError, ValueError), f"{path}: cannot write it: "):
+            draw(flight, meshes, scenario, path)
+        console.print(f"written to {path}", highlight=False)
+    if resimulate:
+        if scenario is None:
+            fail("cannot re-simulate without the log's scenario.yaml")
+        from pgflow_cli.guidance import Guidance
+
+        # a stored scenario this version cannot mesh or guide
+        with exit_on(ValueError, f"{flight.folder / 'scenario.yaml'}: cannot rebuild the guidance: "):
+            guidance = Guidance.from_scenario(scenario)
+        console.print(resimulation(resimulate_flight(flight, guidance)), highlight=False, soft_wrap=True)

@@ -1,0 +1,277 @@
+"""What the commands print: rich tables, report lines and progress bars.
+
+Every function takes library results (a checked scene, a flight report, a
+pre-flight result, mocap poses, a bench report) and returns renderables or
+text; none computes physics or touches a file.  Rich is imported inside the
+functions, so importing this module costs nothing at ``pgflow --help``.
+"""
+
+from __future__ import annotations
+
+#: Columns of the bench tables when printed to a file or a pipe.
+BENCH_WIDTH = 100
+
+
+def xyz(point) -> str:
+    """A point as ``(x, y, z)`` with the shortest exact-looking numbers."""
+    return "(" + ", ".join(f"{value:g}" for value in point) + ")"
+
+
+def progress_bar(verb: str, console):
+    """The bar of a flight in progress on ``console`` (stderr), shown only on a terminal."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(TextColumn(verb + " {task.description}"), BarColumn(),
+                    TextColumn("{task.completed:.1f}/{task.total:.0f} s"), TimeElapsedColumn(),
+                    console=console, transient=True, disable=not console.is_terminal)
+
+
+# ------------------------------------------------------------------ check
+
+def scene_summary(scenario) -> str:
+    """The headline of ``pgflow check``: name, arena, rate, speed, panel size, ground."""
+    arena, guidance = scenario.arena, scenario.guidance
+    return (f"[bold]{scenario.name}[/]  arena {xyz(arena.bounds[0])} to {xyz(arena.bounds[1])} m, "
+            f"{guidance.rate_hz:g} Hz, {guidance.speed:g} m/s, panel size {guidance.panel_size:g} m, "
+            f"ground {'on' if guidance.ground else 'off'}")
+
+
+def scene_tables(scene) -> list:
+    """Rich tables of a checked scene: buildings (meshes), drones, targets."""
+    from rich.box import SIMPLE_HEAD
+    from rich.table import Table
+
+    import numpy as np
+
+    from pgflow_cli.flow import ground_faces
+    from pgflow_cli.guidance import standoff
+    from pgflow_cli.scenario import WaypointTarget
+
+    scenario = scene.scenario
+    style = dict(title_justify="left", box=SIMPLE_HEAD, pad_edge=False, collapse_padding=True)
+    buildings = Table(title="buildings", **style)
+    for column, justify in (("name", "left"), ("shape", "left"), ("triangles", "right"),
+                            ("watertight", "center"), ("volume m³", "right"),
+                            ("thinnest m", "right"), ("panel m", "right"), ("merged", "left")):
+        buildings.add_column(column, justify=justify, no_wrap=column == "name",
+                             min_width=max(len(word) for word in column.split()))
+    for mesh in scene.meshes:
+        panel = f"{mesh.panel_size:.3g}"
+        if mesh.panel_size < scenario.guidance.panel_size:
+            panel = f"[yellow]{panel}[/] (< {scenario.guidance.panel_size:g})"
+        buildings.add_row(mesh.names[0], " + ".join(mesh.shapes), str(len(mesh.mesh.faces)),
+                          "yes" if mesh.mesh.is_watertight else "[red]no[/]", f"{mesh.mesh.volume:.3f}",
+                          f"{mesh.min_thickness:.3g}", panel, ", ".join(mesh.names[1:]) or "-")
+    # the panels guidance solves: the grown bodies' faces, less their bases on the ground when it is a wall
+    guidance_panels = sum(int(np.count_nonzero(~ground_faces(mesh.mesh.triangles))) if scenario.guidance.ground
+                          else len(mesh.mesh.faces) for mesh in scene.guidance_meshes)
+    flow_panel = scenario.guidance.flow_panel_size or scenario.guidance.panel_size
+    buildings.caption = (f"{sum(len(mesh.mesh.faces) for mesh in scene.meshes)} panels in all; guidance solves "
+                         f"{guidance_panels} panels of the bodies grown by {standoff(scenario):g} m "
+                         f"(panel size {flow_panel:g} m)")
+
+    drones = Table(title="drones", **style)
+    for column in ("name", "start", "goals / follow", "radius m", "tello", "rigid body"):
+        drones.add_column(column, no_wrap=column in ("name", "start"))
+    for drone in scenario.drones:
+        mission = (" → ".join(xyz(goal) for goal in drone.goals) if drone.goals
+                   else f"follows {drone.follow}")
+        drones.add_row(drone.name, xyz(drone.start), mission, f"{drone.radius:g}",
+                       drone.tello.ip if drone.tello else "-",
+                       "-" if drone.rigid_body is None else str(drone.rigid_body))
+
+    targets = Table(title="targets", **style)
+    for column in ("name", "kind", "path / start", "speed m/s", "details"):
+        targets.add_column(column)
+    for target in scenario.targets:
+        if isinstance(target, WaypointTarget):
+            targets.add_row(target.name, target.kind, " → ".join(xyz(p) for p in target.points),
+                            f"{target.speed:g}", "loops" if target.loop else "once")
+        else:
+            targets.add_row(target.name, target.kind, xyz(target.start), f"{target.speed:g}",
+                            f"seed {target.seed}, new heading every {target.hold_s:g} s")
+    return [table for table, rows in ((buildings, scene.meshes), (drones, scenario.drones),
+                                      (targets, scenario.targets)) if rows]
+
+
+# ------------------------------------------------------------------ sim, replay
+
+def report_tables(report) -> list:
+    """The flight report (shared by sim, replay and fly): a table per drone and a verdict line."""
+    from rich import box
+    from rich.table import Table
+
+    table = Table(title=f"flight report: {report.ticks} ticks, {report.t_end_s:.2f} s", title_justify="left",
+                  box=box.SIMPLE_HEAD, caption_justify="left",
+                  caption="goals: reached/total, or the target followed and the distance to it at the end; "
+                          "done: landed (goals) or done at a stopped target; sep: least distance to another "
+                          "drone; clear: least clearance to a building; coll: collisions (drone, building, "
+                          "ground); breach: geofence breaches")
+    for column, justify in (("drone", "left"), ("goals", "left"), ("done s", "right"), ("path m", "right"),
+                            ("sep m", "right"), ("to", "left"), ("clear m", "right"),
+                            ("coll", "right"), ("breach", "right")):
+        table.add_column(column, justify=justify)
+    for d in report.drones:
+        if d.follow is None:
+            goals = f"{d.goals_reached}/{d.goals_total}"
+        else:
+            goals = f"{d.follow} {d.target_distance_m:.2f}"
+        table.add_row(d.name, goals if d.finished else f"[red]{goals}[/]",
+                      "-" if d.finish_time_s is None else f"{d.finish_time_s:.2f}", f"{d.path_length_m:.2f}",
+                      "-" if d.nearest is None else f"{d.min_separation_m:.3f}", d.nearest or "-",
+                      "-" if d.min_clearance_m == float("inf") else f"{d.min_clearance_m:.3f}",
+                      f"[red]{d.collisions}[/]" if d.collisions else "0",
+                      f"[red]{d.breaches}[/]" if d.breaches else "0")
+    if report.success:
+        verdict = "[green]flight OK[/]: every drone finished, no collision, no geofence breach"
+    else:
+        unfinished = [d.name for d in report.drones if not d.finished]
+        hit = [d.name for d in report.drones if d.collisions or d.breaches]
+        reasons = ([f"not finished: {', '.join(unfinished)}"] if unfinished else []) + \
+                  ([f"collision or breach: {', '.join(hit)}"] if hit else [])
+        verdict = "[red]flight FAILED[/]: " + "; ".join(reasons or ["no complete tick in the log"])
+    return [table, verdict]
+
+
+def sim_timing(result, rate_hz: float, whole_s: float, realtime: bool) -> str:
+    """How fast ``pgflow sim`` ran: the loop's ticks against real time, and the whole command's."""
+    timing, ticks = result.timing, result.ticks
+    flown = ticks / rate_hz                     # simulated seconds
+    return (f"loop: {ticks} ticks, {1e3 * timing.total() / ticks:.2f} ms each (guidance "
+            f"{1e3 * timing.guidance / ticks:.2f}, rest {1e3 * (timing.total() - timing.guidance) / ticks:.2f}), "
+            f"{timing.total():.2f} s: {flown / max(timing.total(), 1e-9):.0f}x real time; with loading, "
+            f"set-up, log and report {whole_s:.2f} s: {flown / whole_s:.0f}x"
+            + (f", {timing.overruns} overruns" if realtime else ""))
+
+
+def resimulation(result) -> str:
+    """The line of ``replay --resimulate``: how many commands agree, and the largest difference."""
+    where = "" if result.drone is None else f" ({result.drone} at t = {result.at_t_s:.3f} s)"
+    return (f"resimulated {result.commands_compared} guided commands: largest difference "
+            f"{result.max_difference_mps:.3e} m/s{where}")
+
+
+# ------------------------------------------------------------------ fly, mocap
+
+def plan_table(scenario, pre):
+    """The flight plan shown before take-off: what pre-flight measured, per drone."""
+    import math
+
+    from rich.table import Table
+
+    table = Table(title=f"flight plan: {scenario.name}, {len(scenario.drones)} drones", title_justify="left")
+    for column, justify in (("drone", "left"), ("tello", "left"), ("bat %", "right"), ("body", "right"),
+                            ("at m (mocap)", "left"), ("off start m", "right"), ("Hz", "right"),
+                            ("goals", "left")):
+        table.add_column(column, justify=justify, no_wrap=True)
+    for i, drone in enumerate(scenario.drones):
+        position = pre.mocap.positions[i]
+        offset = math.hypot(position[0] - drone.start[0], position[1] - drone.start[1])
+        mission = str(len(drone.goals)) if drone.goals else f"follows {drone.follow}"
+        battery = pre.batteries.get(drone.name)
+        table.add_row(drone.name, drone.tello.ip, "-" if battery is None else str(battery), str(drone.rigid_body),
+                      xyz(position.round(2)), f"{offset:.2f}", f"{pre.mocap.rates_hz[i]:.0f}", mission)
+    return table
+
+
+def preflight_summary(plan, pre, duration_s: float | None) -> str:
+    """The line under the flight plan: the mocap server, its frame rate, the geofence margin, the flight time."""
+    return (f"mocap: {pre.server.app_name} {'.'.join(map(str, pre.server.app_version))}, NatNet "
+            f"{'.'.join(map(str, pre.server.natnet_version[:2]))}, {pre.frame_rate_hz:.0f} frames/s; "
+            f"geofence margin {plan.fly.geofence_margin_m:g} m; flight time "
+            f"{plan.fly.duration_s if duration_s is None else duration_s:g} s")
+
+
+def fly_loop_summary(summary: dict) -> str:
+    """How the flight's loop kept time: its rate, overruns, and the rc and mocap rates per drone."""
+    s = summary
+    rc = ", ".join(f"{name} {rate:.1f}" for name, rate in s["rc_rate_hz"].items() if rate is not None)
+    seen = ", ".join(f"{name} {rate:.0f}" for name, rate in s["mocap_rate_hz_mean"].items() if rate is not None)
+    loop_rate = "-" if s["loop_rate_hz"] is None else f"{s['loop_rate_hz']:.2f}"
+    return (f"loop {loop_rate} Hz of {s['rate_hz']:g} ({s['ticks']} ticks, {s['overruns']} overruns, "
+            f"worst {s['late_max_ms']:.1f} ms late); rc Hz: {rc or '-'}; mocap Hz: {seen or '-'}")
+
+
+def mocap_rows(latest, names: dict) -> list[dict]:
+    """`pgflow mocap --json` entries, sorted by id (ENU, latest valid sample; null where never tracked)."""
+    import math
+
+    def finite(values) -> list | None:
+        values = [float(v) for v in values]
+        return values if all(math.isfinite(v) for v in values) else None
+
+    return [{"id": body, "name": pose.name or names.get(body, ""), "frames": pose.frames,
+             "rate_hz": round(pose.rate_hz, 3), "tracked": bool(pose.tracking_valid),
+             "position": finite(pose.position_enu), "quaternion": finite(pose.quaternion_enu)}
+            for body, pose in sorted(latest.items())]
+
+
+def mocap_table(rows: list[dict], drones: dict, title: str):
+    """The live table of ``pgflow mocap``: one row per rigid body (ENU metres, yaw CCW from east)."""
+    import math
+
+    from rich.table import Table
+
+    table = Table(title=title, title_justify="left")
+    for column, justify in (("id", "right"), ("name", "left"), ("drone", "left"), ("x m", "right"), ("y m", "right"),
+                            ("z m", "right"), ("yaw °", "right"), ("tracked", "center"), ("rate Hz", "right"),
+                            ("frames", "right")):
+        table.add_column(column, justify=justify)
+    for row in rows:
+        p, q = row["position"], row["quaternion"]
+        xyz_m = [f"{v:.3f}" for v in p] if p else ["-"] * 3
+        yaw = "-"
+        if q:
+            x, y, z, w = q
+            yaw = f"{math.degrees(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))):.1f}"
+        table.add_row(str(row["id"]), row["name"], drones.get(row["id"], "-"), *xyz_m, yaw,
+                      "yes" if row["tracked"] else "[red]no[/]", f"{row['rate_hz']:.0f}", str(row["frames"]))
+    return table
+
+
+# ------------------------------------------------------------------ bench
+
+def bench_tables(report) -> list:
+    """Rich renderables of a bench report: the machine, the drones x buildings cases, the scale mode."""
+    from rich import box
+    from rich.table import Table
+
+    style = dict(title_justify="left", box=box.SIMPLE_HEAD, caption_justify="left", pad_edge=False,
+                 padding=(0, 1), collapse_padding=True)
+    machine = (f"machine: GEMM {report.gemm_size}³ {report.gemm_f32_gflops:.0f} GFLOP/s float32, "
+               f"{report.gemm_f64_gflops:.0f} GFLOP/s float64" + (" (quick run)" if report.quick else ""))
+    cases = Table(title="one guidance step, coupled solve vs the paper's algorithm as written", **style,
+                  caption="ms, p95: median and 95th percentile of one step (every drone's command); ref: the "
+                          "reference's step (~: scaled from its first drones); max°: largest angle between the "
+                          "two methods' commands; kept: A⁻ᵀ entries kept by the compression; GEMM: the "
+                          "machine's float32 GFLOP/s at the solve's shape (drones, panels) @ (panels, panels); "
+                          "step: 2 N n² / median, GFLOP/s" + "".join("\n" + note for note in report.notes))
+    for column in ("drones", "bldgs", "panels", "ms", "p95", "ref ms", "speed", "max°", "kept", "GEMM", "step"):
+        cases.add_column(column, justify="right")
+    for r in report.cases:
+        partial = r.reference_drones < r.drones
+        cases.add_row(str(r.drones), str(r.buildings), str(r.panels), f"{1e3 * r.median_s:.2f}",
+                      f"{1e3 * r.p95_s:.2f}", ("~" if partial else "") + f"{1e3 * r.reference_s:.0f}",
+                      f"{r.speedup:.0f}x", f"{r.max_angle_deg:.1e}", f"{100 * r.kept_fraction:.0f}%",
+                      f"{r.gemm_gflops:.0f}", f"{r.step_gflops:.0f}")
+    tables = [machine, cases]
+    if report.scale:
+        scale = Table(title="scale mode step", **style,
+                      caption="clusters of close buildings solved alone; each drone coupled to the clusters near "
+                              "it or its goal, the others as dipoles")
+        for column in ("drones", "bldgs", "panels", "ms", "p95", "rate Hz"):
+            scale.add_column(column, justify="right")
+        for r in report.scale:
+            scale.add_row(str(r.drones), str(r.buildings), str(r.panels), f"{1e3 * r.median_s:.1f}",
+                          f"{1e3 * r.p95_s:.1f}", f"{r.rate_hz:.1f}")
+        tables.append(scale)
+    if report.scale_errors:
+        errors = Table(title="scale mode vs coupled solve", **style,
+                       caption="max°, mean°: the angle between the two commands, over every drone of the scene")
+        for column in ("drones", "bldgs", "panels", "max°", "mean°"):
+            errors.add_column(column, justify="right")
+        for r in report.scale_errors:
+            errors.add_row(str(r.drones), str(r.buildings), str(r.panels), f"{r.max_angle_deg:.3f}",
+                           f"{r.mean_angle_deg:.3f}")
+        tables.append(errors)
+    return tables

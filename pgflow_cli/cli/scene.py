@@ -1,0 +1,50 @@
+"""`pgflow check` and `pgflow schema`: a scenario file, validated and shown."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from pgflow_cli.cli.errors import exit_on
+from pgflow_cli.cli.render import scene_summary, scene_tables
+
+
+def check(
+    scenario: Path = typer.Argument(..., metavar="SCENARIO", help="the scenario YAML file"),
+    plot: Optional[Path] = typer.Option(None, "--plot", metavar="FILE.png",
+                                        help="also draw a top and a side view of the scene into this PNG"),
+) -> None:
+    """Validate a scenario and show its buildings (meshes, panels), drones and targets.
+
+    Exits 0 for a valid file, 2 with one line FILE:LINE: KEY: PROBLEM for an invalid one.
+    """
+    from rich.console import Console
+
+    from pgflow_cli.scenario import ScenarioError, load_scene
+
+    with exit_on(ScenarioError):
+        scene = load_scene(scenario)
+    console = Console()
+    console.print(scene_summary(scene.scenario))
+    for table in scene_tables(scene):
+        console.print(table)
+    for warning in scene.warnings:
+        console.print(f"[yellow]warning:[/] {warning}", highlight=False, soft_wrap=True)
+    if plot is not None:
+        from pgflow_cli.plots import save_scene
+
+        with exit_on(OSError, f"{plot}: cannot write the plot: "):
+            save_scene(plot, scene.meshes, scene.scenario)
+        console.print(f"plot written to {plot}", highlight=False)
+    console.print(f"[green]valid[/]: {scenario} ({len(scene.warnings)} warnings)", highlight=False)
+
+
+def schema() -> None:
+    """Print the scenario JSON Schema, for editors: pgflow schema > pgflow.schema.json"""
+    import json
+
+    from pgflow_cli.scenario import scenario_json_schema
+
+    typer.echo(json.dumps(scenario_json_schema(), indent=2))
