@@ -192,8 +192,7 @@ class ReferenceGuidance:
         self.config = guidance.config
         self._radii = None if drone_radii is None else np.asarray(drone_radii, dtype=float).reshape(-1)
         self._freestream = np.array(self.config.freestream, dtype=float)
-        panels = guidance.triangles
-        self.panels = panels
+        self.panels = panels = guidance.triangles
         if len(panels):
             self.centroids = panels.mean(axis=1)
             cross = np.cross(panels[:, 1] - panels[:, 0], panels[:, 2] - panels[:, 0])
@@ -275,9 +274,10 @@ def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------------ timing
 
-def timed(step: Callable[[], object], repeats: int) -> np.ndarray:
-    """(repeats,) wall seconds of ``step()`` after one untimed warm-up call."""
-    step()
+def timed(step: Callable[[], object], repeats: int, *, warm_up: bool = True) -> np.ndarray:
+    """(repeats,) wall seconds of ``step()``, after one untimed warm-up call unless ``warm_up`` is False."""
+    if warm_up:
+        step()
     out = np.empty(repeats)
     for r in range(repeats):
         start = time.perf_counter()
@@ -371,10 +371,6 @@ class BenchReport:
 
 # ------------------------------------------------------------------ running
 
-def _default_cases() -> list[tuple[int, int]]:
-    return [(d, b) for b in BUILDING_COUNTS for d in DRONE_COUNTS]
-
-
 def _reference_commands(guidance: Guidance, reference: ReferenceGuidance, positions: np.ndarray,
                         goals: np.ndarray, budget_s: float, repeats: int) -> tuple[np.ndarray, float, int]:
     """The reference's commands for its first k drones, its step time (scaled to all drones if k < N), and k.
@@ -397,14 +393,8 @@ def _reference_commands(guidance: Guidance, reference: ReferenceGuidance, positi
         return commands, spent * len(positions) / done, done
     steps = [spent]
     while len(steps) < repeats and sum(steps) < budget_s:
-        steps.append(_timed_once(lambda: reference.flow(positions, goals)))
+        steps.append(float(timed(lambda: reference.flow(positions, goals), 1, warm_up=False)[0]))
     return commands, float(np.median(steps)), done
-
-
-def _timed_once(step: Callable[[], object]) -> float:
-    start = time.perf_counter()
-    step()
-    return time.perf_counter() - start
 
 
 def _case(guidance: Guidance, reference: ReferenceGuidance, scene: BenchScene, drones: int,
@@ -465,7 +455,7 @@ def run_bench(*, quick: bool = False, cases: Sequence[tuple[int, int]] | None = 
 
     repeats = QUICK_REPEATS if quick else REPEATS
     budget = QUICK_REFERENCE_BUDGET_S if quick else REFERENCE_BUDGET_S
-    cases = list(_default_cases() if cases is None else cases)
+    cases = [(d, b) for b in BUILDING_COUNTS for d in DRONE_COUNTS] if cases is None else list(cases)
     scale = [(1000, 100)] if scale is None else list(scale)
     if scale_errors is None:
         scale_errors = [(100, 10)] + ([] if quick else [(200, 20)])
