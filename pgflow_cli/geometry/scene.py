@@ -26,7 +26,7 @@ from pgflow_cli.geometry.shapes import grown, min_thickness, shape_of
 from pgflow_cli.geometry.solid import GeometryError, effective_panel, touching, union
 
 if TYPE_CHECKING:
-    from pgflow_cli.scenario import Scenario
+    from pgflow_cli.scenario.models import Scenario
 
 log = logging.getLogger(__name__)
 

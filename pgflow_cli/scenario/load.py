@@ -1,0 +1,346 @@
+"""Scenario files as text: the YAML source, key paths with their lines, and the error messages.
+
+Every problem found while loading is raised as one :class:`ScenarioError`
+whose message names the file, the YAML line, the key path and what was
+expected: ``<file>:<line>: <key path>: <problem>``.  A :class:`Source` keeps a
+file's YAML node tree to put a line on any key path, and :meth:`Source.validate`
+turns pydantic's errors into such messages (unknown keys get a did-you-mean).
+"""
+
+from __future__ import annotations
+
+import difflib
+import types
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any, Iterable, Literal, Union, get_args, get_origin
+
+from pydantic import BaseModel
+
+from pgflow_cli.scenario.models import Scenario
+
+if TYPE_CHECKING:
+    import yaml
+
+Loc = tuple[Union[str, int], ...]
+"""A key path as a tuple: ``("buildings", 2, "radius")`` is ``buildings[2].radius``."""
+
+Problem = tuple[Loc, str]
+"""Where something is wrong (or risky) and what."""
+
+_DISCRIMINATORS = ("shape", "kind")  # the keys that pick a building's or target's model
+
+
+class ScenarioError(ValueError):
+    """A scenario file is invalid; ``str(error)`` is one line for the user."""
+
+    def __init__(self, message: str, *, path: Path | None = None,
+                 key: str | None = None, line: int | None = None):
+        super().__init__(message)
+        self.path = path
+        self.key = key
+        self.line = line
+
+
+@dataclass(frozen=True)
+class ScenarioWarning:
+    """A risky but valid choice, located like a :class:`ScenarioError`."""
+
+    path: Path
+    line: int | None
+    key: str
+    message: str
+
+    def __str__(self) -> str:
+        return _located(self.path, self.line, self.key, self.message)
+
+
+def _located(path: Path, line: int | None, key: str, message: str) -> str:
+    where = f"{path}:{line}" if line is not None else f"{path}"
+    return f"{where}: {key}: {message}" if key else f"{where}: {message}"
+
+
+def key_path(parts: Iterable[str | int]) -> str:
+    """A key path as text: ``("buildings", 2, "radius")`` -> ``buildings[2].radius``."""
+    text = "".join(f"[{part}]" if isinstance(part, int) else f".{part}" for part in parts)
+    return text.lstrip(".")
+
+
+class Source:
+    """A scenario file's text as data plus its YAML node tree, to put line numbers on key paths."""
+
+    def __init__(self, path: Path, root: yaml.Node, data: dict):
+        self.path = path
+        self.root = root
+        self.data = data
+
+    @classmethod
+    def read(cls, path: Path) -> Source:
+        import yaml
+
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ScenarioError(f"{path}: cannot read: {exc.strerror or exc}", path=path) from None
+        except UnicodeDecodeError as exc:
+            raise ScenarioError(f"{path}: not UTF-8 text (byte {exc.start})", path=path) from None
+        loader = yaml.SafeLoader(text)
+        try:
+            root = loader.get_single_node()
+            data = loader.construct_document(root) if root is not None else None
+        except yaml.MarkedYAMLError as exc:
+            mark = exc.problem_mark or exc.context_mark
+            line = mark.line + 1 if mark is not None else None
+            problem = (exc.problem or exc.context or "syntax error").removeprefix("but ")
+            if exc.context and exc.problem and exc.context_mark is not None:
+                problem += f" ({exc.context} started on line {exc.context_mark.line + 1})"
+            raise ScenarioError(_located(path, line, "", f"invalid YAML: {problem}"), path=path, line=line) from None
+        except yaml.YAMLError as exc:
+            raise ScenarioError(f"{path}: invalid YAML: {exc}", path=path) from None
+        finally:
+            loader.dispose()
+        if not isinstance(data, dict):
+            line = root.start_mark.line + 1 if root is not None else 1
+            got = "an empty file" if data is None else f"{show(data)}"
+            raise ScenarioError(_located(path, line, "", f"expected a mapping with name, arena and drones, got {got}"),
+                                path=path, line=line)
+        source = cls(path, root, data)
+        source._refuse_duplicate_keys(root, ())
+        return source
+
+    # -- locating
+
+    def where(self, loc: Loc) -> tuple[str, int]:
+        """Key path text and 1-based line of ``loc`` (a pydantic loc or a plain key path).
+
+        Parts that name a discriminator tag (pydantic inserts ``"box"`` after ``buildings[0]``)
+        are dropped; a key that is missing from the file gets the line of its parent.
+        """
+        import yaml
+
+        node, anchor, parts = self.root, self.root, []
+        for element in loc:
+            if isinstance(node, yaml.MappingNode) and isinstance(element, str):
+                entry = next(((k, v) for k, v in node.value if k.value == element), None)
+                if entry is None and any(k.value in _DISCRIMINATORS and v.value == element for k, v in node.value):
+                    continue
+                parts.append(element)
+                if entry is None:
+                    node = None
+                else:
+                    anchor, node = entry
+            elif isinstance(node, yaml.SequenceNode) and isinstance(element, int):
+                parts.append(element)
+                if 0 <= element < len(node.value):
+                    anchor = node = node.value[element]
+                else:
+                    node = None
+            else:
+                parts.append(element)
+                node = None
+        return key_path(parts), anchor.start_mark.line + 1
+
+    def error(self, loc: Loc, message: str) -> ScenarioError:
+        key, line = self.where(loc)
+        return ScenarioError(_located(self.path, line, key, message), path=self.path, key=key, line=line)
+
+    def warning(self, loc: Loc, message: str) -> ScenarioWarning:
+        key, line = self.where(loc)
+        return ScenarioWarning(self.path, line, key, message)
+
+    def raise_first(self, problems: Iterable[Problem]) -> None:
+        """Raise the problem that comes first in the file, if any."""
+        located = [(self.where(loc)[1], order, loc, message) for order, (loc, message) in enumerate(problems)]
+        if located:
+            _, _, loc, message = min(located, key=lambda item: item[:2])
+            raise self.error(loc, message)
+
+    # -- the checks
+
+    def _refuse_duplicate_keys(self, node: yaml.Node, loc: Loc) -> None:
+        import yaml
+
+        if isinstance(node, yaml.MappingNode):
+            seen: dict[str, int] = {}
+            for key_node, value_node in node.value:
+                key = key_node.value
+                if key in seen and key != "<<":
+                    line = key_node.start_mark.line + 1
+                    message = f"duplicate key {key!r} (first given on line {seen[key]})"
+                    raise ScenarioError(_located(self.path, line, key_path((*loc, key)), message),
+                                        path=self.path, key=key_path((*loc, key)), line=line)
+                seen[key] = key_node.start_mark.line + 1
+                self._refuse_duplicate_keys(value_node, (*loc, key))
+        elif isinstance(node, yaml.SequenceNode):
+            for index, item in enumerate(node.value):
+                self._refuse_duplicate_keys(item, (*loc, index))
+
+    def validate(self) -> Scenario:
+        """The typed scenario; raises for the first schema problem (the models' own rules included)."""
+        from pydantic import ValidationError
+
+        problems: list[Problem] = []
+        if "base_dir" in self.data:
+            problems.append((("base_dir",), _unknown_key("base_dir", _field_names(()))))
+        scenario = None
+        try:
+            scenario = Scenario.model_validate({**self.data, "base_dir": self.path.resolve().parent})
+        except ValidationError as exc:
+            problems += [_pydantic_problem(error) for error in _root_causes(exc.errors())]
+        self.raise_first(problems)
+        return scenario
+
+
+# ------------------------------------------------------------- pydantic errors
+
+def _root_causes(errors: list[dict]) -> list[dict]:
+    """Drop errors that another error explains.
+
+    An error on a container is explained by an error inside it; a missing key by an
+    unknown key in the same mapping (most likely the same key, misspelt).
+    """
+    locs = [tuple(error["loc"]) for error in errors]
+    misspelt_in = {loc[:-1] for error, loc in zip(errors, locs) if error["type"] == "extra_forbidden"}
+    return [error for error, loc in zip(errors, locs)
+            if not any(len(other) > len(loc) and other[:len(loc)] == loc for other in locs)
+            and not (error["type"] == "missing" and loc[:-1] in misspelt_in)]
+
+
+def _options(annotation: Any) -> list:
+    """The concrete types an annotation allows (Annotated, Optional and unions unwrapped)."""
+    origin = get_origin(annotation)
+    if origin is Annotated:
+        return _options(get_args(annotation)[0])
+    if origin is Union or origin is types.UnionType:
+        return [option for arg in get_args(annotation) for option in _options(arg)]
+    return [] if annotation is type(None) else [annotation]
+
+
+def _is_model(option: Any) -> bool:
+    return isinstance(option, type) and issubclass(option, BaseModel)
+
+
+def _tags(model: type[BaseModel]) -> set[str]:
+    """The values of the model's Literal fields (its discriminator tag)."""
+    return {value for field in model.model_fields.values() if get_origin(field.annotation) is Literal
+            for value in get_args(field.annotation)}
+
+
+def _types_at(loc: Loc) -> list:
+    """The types that a pydantic loc (tags included) may hold."""
+    options: list = [Scenario]
+    for element in loc:
+        following: list = []
+        for option in options:
+            if _is_model(option):
+                if element in option.model_fields:
+                    following += _options(option.model_fields[element].annotation)
+                elif element in _tags(option):
+                    following.append(option)
+            elif get_origin(option) is tuple and isinstance(element, int):
+                args = get_args(option)
+                if len(args) == 2 and args[1] is Ellipsis:
+                    following += _options(args[0])
+                elif element < len(args):
+                    following += _options(args[element])
+        options = following
+    return options
+
+
+def _field_names(loc: Loc) -> list[str]:
+    names = {name for option in _types_at(loc) if _is_model(option) for name in option.model_fields}
+    return sorted(names - {"base_dir"})
+
+
+def _fixed_length(loc: Loc) -> int | None:
+    lengths = {len(get_args(option)) for option in _types_at(loc)
+               if get_origin(option) is tuple and Ellipsis not in get_args(option)}
+    return lengths.pop() if len(lengths) == 1 else None
+
+
+def did_you_mean(word: str, choices: Iterable[str]) -> str:
+    """``"; did you mean 'x'?"`` for the choice closest to ``word``, or "" when none is close."""
+    close = difflib.get_close_matches(str(word), list(choices), n=1)
+    return f"; did you mean {close[0]!r}?" if close else ""
+
+
+def _unknown_key(key: Any, fields: list[str]) -> str:
+    hint = did_you_mean(key, fields)
+    return f"unknown key {key!r}{hint}" if hint else f"unknown key {key!r}; expected one of: {', '.join(fields)}"
+
+
+def show(value: Any) -> str:
+    """A short YAML-like rendering of a value for messages."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, (list, tuple)):
+        text = "[" + ", ".join(show(item) for item in value) + "]"
+    elif isinstance(value, dict):
+        text = "{" + ", ".join(f"{key}: {show(item)}" for key, item in value.items()) + "}"
+    elif isinstance(value, str):
+        text = repr(value)
+    else:
+        text = str(value)
+    limit = 60  # keep the message on one readable line
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+_BOUND_WORDS = {"greater_than": ("gt", ">"), "greater_than_equal": ("ge", ">="),
+                "less_than": ("lt", "<"), "less_than_equal": ("le", "<=")}
+_EXPECTED = {
+    "float_parsing": "a number", "float_type": "a number",
+    "int_parsing": "a whole number", "int_type": "a whole number", "int_from_float": "a whole number",
+    "bool_parsing": "true or false", "bool_type": "true or false",
+    "tuple_type": "a list", "list_type": "a list",
+    "model_type": "a mapping (key: value pairs)", "dict_type": "a mapping (key: value pairs)",
+    "model_attributes_type": "a mapping (key: value pairs)",
+    "finite_number": "a finite number",
+}
+
+
+def _pydantic_problem(error: dict) -> Problem:
+    """One pydantic error as (loc, readable message)."""
+    kind, loc = error["type"], tuple(error["loc"])
+    ctx, got = error.get("ctx") or {}, error.get("input")
+    if kind == "extra_forbidden":
+        return loc, _unknown_key(loc[-1], _field_names(loc[:-1]))
+    if kind in ("union_tag_invalid", "union_tag_not_found"):
+        key = str(ctx.get("discriminator", "")).strip("'\"")
+        tags = sorted(tag for option in _types_at(loc) if _is_model(option) for tag in _tags(option))
+        if kind == "union_tag_not_found":
+            return (*loc, key), f"required key missing: one of {', '.join(tags)}"
+        return (*loc, key), f"unknown {key} {ctx.get('tag')!r}{did_you_mean(ctx.get('tag'), tags)} " \
+                            f"(expected one of: {', '.join(tags)})"
+    if kind == "missing":
+        if loc and isinstance(loc[-1], int):
+            return loc[:-1], f"expected {_fixed_length(loc[:-1]) or 'more'} values, got {len(got)}: {show(got)}"
+        return loc, "required key missing"
+    if kind in ("too_short", "too_long"):
+        fixed = _fixed_length(loc)
+        count = ctx.get("actual_length")
+        if fixed is not None:
+            return loc, f"expected {fixed} values, got {count}: {show(got)}"
+        if kind == "too_short":
+            return loc, f"needs at least {ctx.get('min_length')} item(s), got {count}"
+        return loc, f"allows at most {ctx.get('max_length')} item(s), got {count}"
+    if kind in _BOUND_WORDS:
+        name, word = _BOUND_WORDS[kind]
+        return loc, f"must be {word} {show(ctx.get(name))}, got {show(got)}"
+    if kind in _EXPECTED:
+        return loc, f"expected {_EXPECTED[kind]}, got {show(got)}"
+    if kind == "string_type":
+        quote = " (quote it)" if isinstance(got, (int, float)) else ""
+        return loc, f"expected a text string, got {show(got)}{quote}"
+    if kind == "string_too_short":
+        return loc, "must not be empty"
+    if kind == "literal_error":
+        return loc, f"expected {ctx.get('expected')}, got {show(got)}"
+    if kind == "value_error":
+        return loc, str(error["msg"]).removeprefix("Value error, ")
+    message = str(error["msg"])
+    return loc, f"{message[:1].lower()}{message[1:]}, got {show(got)}"
+
