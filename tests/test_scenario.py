@@ -211,3 +211,21 @@ def test_python_api_builds_scenarios_without_files():
         "drones": [{"name": "a", "start": [0.5, 0.5, 0.5], "goals": [[0.6, 0.5, 0.5]]}]})
     assert scenario.guidance.rate_hz == 40.0 and scenario.base_dir == Path(".")
     assert "base_dir" not in str(scenario_json_schema())
+
+
+@pytest.mark.parametrize("guidance, line, got", [
+    ("guidance: {panel_size: 0.5, freestream: [0.2, 0, 0.1]}\n", 3, "[0.2, 0, 0.1]"),
+    ("guidance:\n  panel_size: 0.5\n  ground: true\n  freestream: [0, 0, -0.3]\n", 3, "[0, 0, -0.3]"),
+])
+def test_a_vertical_freestream_over_the_ground_is_a_located_error(tmp_path, guidance, line, got):
+    path = _file(tmp_path, "name: t\narena: {bounds: [[-4.5, -4.5, 0], [4.5, 4.5, 4]]}\n" + guidance + ONE_DRONE)
+    error = _error(path)
+    assert (error.key, error.line) == ("guidance", line)
+    assert str(error) == (f"{path}:{line}: guidance: freestream must be horizontal when ground is on "
+                          f"(a vertical stream would cross the ground wall), got {got}")
+
+
+def test_a_vertical_freestream_without_the_ground_loads(tmp_path):
+    path = _file(tmp_path, "name: t\narena: {bounds: [[-4.5, -4.5, 0], [4.5, 4.5, 4]]}\n"
+                           "guidance: {ground: false, freestream: [0, 0, 0.1]}\n" + ONE_DRONE)
+    assert load_scenario(path).guidance.freestream == (0.0, 0.0, 0.1)

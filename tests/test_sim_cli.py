@@ -99,5 +99,5 @@ def test_a_guidance_block_the_law_refuses_exits_2(tmp_path):
     path.write_text(SCENARIO.replace("guidance: {rate_hz: 20}", "guidance: {rate_hz: 20, freestream: [0, 0, 0.1]}"))
     result = CliRunner().invoke(app, ["sim", str(path), "--out", str(tmp_path / "logs")])
     assert result.exit_code == 2
-    assert result.stderr.startswith(f"{path}: guidance: ") and len(result.stderr.strip().splitlines()) == 1
+    assert result.stderr.startswith(f"{path}:3: guidance: freestream ") and len(result.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "logs").exists()

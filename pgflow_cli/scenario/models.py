@@ -14,7 +14,7 @@ import math
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 from pydantic.json_schema import SkipJsonSchema
 
 
@@ -128,6 +128,13 @@ class GuidanceConfig(_Model):
                                                         "(they answer the goal's strong sink), m")
     blas_threads: int | None = Field(1, ge=1, description="BLAS threads during a guidance step (its matrix products are small: more threads "
                                                           "synchronise more than they gain); null leaves BLAS as configured")
+
+    @model_validator(mode="after")
+    def _horizontal_over_ground(self) -> GuidanceConfig:
+        if self.ground and self.freestream[2] != 0.0:
+            raise ValueError("freestream must be horizontal when ground is on (a vertical stream would cross "
+                             f"the ground wall), got [{', '.join(f'{v:g}' for v in self.freestream)}]")
+        return self
 
 
 # ----------------------------------------------------------------------- buildings
