@@ -27,7 +27,7 @@ import numpy as np
 
 from pgflow_cli.flow import ground_images, point_source_velocity, source_triangle_velocity
 from pgflow_cli.guidance import Guidance
-from pgflow_cli.scenario import Drone, GuidanceConfig
+from pgflow_cli.scenario.models import Drone, GuidanceConfig
 
 log = logging.getLogger(__name__)
 

@@ -27,7 +27,7 @@ from typing import Protocol
 import numpy as np
 
 from pgflow_cli.rc import RC_LIMIT, body_velocity, enu_velocity, wrap_angle
-from pgflow_cli.scenario import SimConfig
+from pgflow_cli.scenario.models import SimConfig
 from pgflow_cli.sim import TelloDynamics
 
 log = logging.getLogger(__name__)

@@ -21,7 +21,7 @@ if TYPE_CHECKING:
 
     from pgflow_cli.geometry import BuildingMesh
     from pgflow_cli.logs import FlightLog, MeshRecord
-    from pgflow_cli.scenario import Scenario
+    from pgflow_cli.scenario.models import Scenario
 
 BUILDING_FACE = "0.78"     # light grey fill, so the panel edges stay visible
 BUILDING_EDGE = "0.45"
@@ -55,7 +55,7 @@ def draw_scene(ax_top: Axes, ax_side: Axes, meshes: Sequence[BuildingMesh],
     from matplotlib.collections import PolyCollection
     from matplotlib.patches import Rectangle
 
-    from pgflow_cli.scenario import WaypointTarget
+    from pgflow_cli.scenario.models import WaypointTarget
 
     for mesh in meshes:
         triangles = mesh.mesh.triangles  # (n, 3, 3) world ENU

@@ -21,7 +21,7 @@ from pgflow_cli.logs import FlightLog, LogError
 
 if TYPE_CHECKING:
     from pgflow_cli.loop import GuidanceLaw
-    from pgflow_cli.scenario import Scenario
+    from pgflow_cli.scenario.models import Scenario
 
 _GUIDED_CODES = tuple(STATE_NAMES.index(name) for name in sorted(GUIDED_STATES))
 
@@ -149,7 +149,7 @@ def stored_scenario(folder: Path) -> "Scenario":
     import yaml
     from pydantic import ValidationError
 
-    from pgflow_cli.scenario import Scenario
+    from pgflow_cli.scenario.models import Scenario
 
     path = Path(folder) / "scenario.yaml"
     try:

@@ -40,7 +40,7 @@ import numpy as np
 from djitellopy import tello as djitello
 
 from pgflow_cli.rc import RC_LIMIT, enu_velocity_to_rc
-from pgflow_cli.scenario import Drone, Scenario, TelloLink
+from pgflow_cli.scenario.models import Drone, Scenario, TelloLink
 
 log = logging.getLogger(__name__)
 

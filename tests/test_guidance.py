@@ -8,7 +8,8 @@ import trimesh
 
 from pgflow_cli import geometry
 from pgflow_cli.flow import point_source_velocity
-from pgflow_cli.guidance import Guidance, standoff
+from pgflow_cli.guidance import Guidance
+from pgflow_cli.scenario import standoff
 from pgflow_cli.scenario import GuidanceConfig, Scenario
 
 log = logging.getLogger(__name__)
@@ -208,7 +209,7 @@ def test_commands_never_take_a_drone_below_the_ground():
 
 def test_a_vertical_freestream_with_the_ground_is_refused():
     with pytest.raises(ValueError, match="freestream must be horizontal"):
-        Guidance(NO_BUILDINGS, GuidanceConfig(freestream=(0.0, 0.0, 0.2)))
+        GuidanceConfig(freestream=(0.0, 0.0, 0.2))
 
 
 # --------------------------------------------------------------- streamlines

@@ -2,10 +2,9 @@
 
 A command never shows a traceback for input it refuses: the library raises
 its own error (``ScenarioError``, ``LogError``, ``ArenaError``,
-``PreflightRefused``, ``TelloError``, an ``OSError`` on a file or a socket,
-the ``ValueError`` of a guidance block the law refuses), and the command
-wraps the call in :func:`exit_on`, naming the errors it expects there and the
-context the user needs (which file, which option).  :func:`fail` is the same
+``PreflightRefused``, ``TelloError``, an ``OSError`` on a file or a socket),
+and the command wraps the call in :func:`exit_on`, naming the errors it
+expects there and the context the user needs (which file, which option).  :func:`fail` is the same
 line for a refusal the command finds itself.
 """
 

@@ -39,9 +39,7 @@ def sim(
     from pgflow_cli.sim import run_sim
 
     started = time.perf_counter()
-    # the inner block answers first: a ScenarioError (a ValueError) names its own file and line;
-    # any other ValueError is a guidance block the law refuses (e.g. a vertical free stream over the ground)
-    with exit_on(ValueError, f"{scenario}: guidance: "), exit_on(ScenarioError):
+    with exit_on(ScenarioError):
         scene = load_scene(scenario)
         guidance = Guidance.from_scenario(scene.scenario)
     total = scene.scenario.sim.duration_s if duration is None else duration

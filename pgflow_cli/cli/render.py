@@ -44,7 +44,7 @@ def scene_tables(scene) -> list:
     import numpy as np
 
     from pgflow_cli.flow import ground_faces
-    from pgflow_cli.guidance import standoff
+    from pgflow_cli.scenario import standoff
     from pgflow_cli.scenario import WaypointTarget
 
     scenario = scene.scenario

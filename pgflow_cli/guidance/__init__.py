@@ -7,8 +7,8 @@
 - :mod:`~pgflow_cli.guidance.build`: the effects of setting up: method choice, disk cache, BLAS threads.
 """
 
-from pgflow_cli.guidance.law import Guidance, command_velocity, stall_terms, standoff
+from pgflow_cli.guidance.law import Guidance, command_velocity, stall_terms
 from pgflow_cli.guidance.onsets import Onsets
 from pgflow_cli.guidance.responses import SCALE_FAR_FACTOR
 
-__all__ = ["SCALE_FAR_FACTOR", "Guidance", "Onsets", "command_velocity", "standoff", "stall_terms"]
+__all__ = ["SCALE_FAR_FACTOR", "Guidance", "Onsets", "command_velocity", "stall_terms"]

@@ -23,7 +23,7 @@ from pgflow_cli.cache import cached, digest, source_digest
 from pgflow_cli.guidance.responses import CoupledResponse, ExactResponse, ScaleResponse
 
 if TYPE_CHECKING:
-    from pgflow_cli.scenario import GuidanceConfig
+    from pgflow_cli.scenario.models import GuidanceConfig
 
 
 def solver_method(config: GuidanceConfig, panels: int) -> str:

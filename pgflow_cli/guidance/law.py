@@ -39,24 +39,19 @@ from pgflow_cli.flow.batched import COMPILED_ROWS, SINGLE, compiled_kernels
 from pgflow_cli.guidance.build import BlasThreads, cached_response, solver_method
 from pgflow_cli.guidance.onsets import Onsets
 from pgflow_cli.guidance.responses import box_distance
-from pgflow_cli.scenario import Drone, GuidanceConfig
+from pgflow_cli.scenario.models import Drone, GuidanceConfig, standoff
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
     import trimesh
 
-    from pgflow_cli.scenario import Scenario
+    from pgflow_cli.scenario.models import Scenario
 
 log = logging.getLogger(__name__)
 
 _UP = np.array([0.0, 0.0, 1.0])
 _EAST = np.array([1.0, 0.0, 0.0])
-
-
-def standoff(scenario: "Scenario") -> float:
-    """Metres by which buildings are grown for guidance: the largest drone radius plus ``standoff_margin``."""
-    return max(d.radius for d in scenario.drones) + scenario.guidance.standoff_margin
 
 
 class _SurfaceGuard:
@@ -188,9 +183,6 @@ class Guidance:
                  bodies: "Sequence[trimesh.Trimesh] | None" = None):
         self.config = config
         self._freestream = np.array(config.freestream, dtype=float)
-        if config.ground and self._freestream[2] != 0.0:
-            raise ValueError("guidance.freestream must be horizontal when guidance.ground is on "
-                             "(a vertical stream would cross the ground wall)")
         self._radii = None if drone_radii is None else np.ascontiguousarray(drone_radii, dtype=float).reshape(-1)
         if self._radii is not None and np.any(~(self._radii > 0.0)):
             raise ValueError("drone radii must be positive")

@@ -22,7 +22,7 @@ from pgflow_cli.flow import COINCIDENT_SQ, FOUR_PI, ground_images
 from pgflow_cli.flow.batched import SINGLE, compiled_kernels
 
 if TYPE_CHECKING:
-    from pgflow_cli.scenario import GuidanceConfig
+    from pgflow_cli.scenario.models import GuidanceConfig
 
 #: Squared separations from a matrix product carry about this many units of
 #: round-off of the largest |x|^2 (a few additions of terms of that size).

@@ -41,7 +41,7 @@ from pgflow_cli.flow.batched import (SINGLE, CompressedInverse, NearPairs, Panel
 
 if TYPE_CHECKING:
     from pgflow_cli.guidance.onsets import Onsets
-    from pgflow_cli.scenario import GuidanceConfig
+    from pgflow_cli.scenario.models import GuidanceConfig
 
 log = logging.getLogger(__name__)
 

@@ -22,7 +22,7 @@ from .udp import (DECODE_ERROR_LOG_EVERY, JOIN_TIMEOUT_S, MAX_DATAGRAM, POLL_S, 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
 
-    from pgflow_cli.scenario import Mocap
+    from pgflow_cli.scenario.models import Mocap
 
 log = logging.getLogger(__name__)
 
