@@ -38,6 +38,7 @@ from pgflow_cli.flow import (FAR_FIELD_FACTOR, FOUR_PI, PanelSolver, Panels, gro
                              point_source_normal_influence)
 from pgflow_cli.flow.batched import (SINGLE, CompressedInverse, NearPairs, PanelField, PointInfluence, body_labels,
                                      compiled_kernels, panel_blocks)
+from pgflow_cli.geometry.clearance import box_distance as numpy_box_distance
 
 if TYPE_CHECKING:
     from pgflow_cli.guidance.onsets import Onsets
@@ -64,17 +65,11 @@ def _body_boxes(triangles: np.ndarray) -> np.ndarray:
 
 
 def box_distance(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """(m, b) distance from points (m, 3) to boxes (b, 2, 3), 0 inside, m."""
+    """(m, b) distance from points (m, 3) to boxes (b, 2, 3), 0 inside, m: compiled, else geometry's numpy."""
     kernels = compiled_kernels()
     if kernels is not None:
         return kernels.box_distance(np.ascontiguousarray(points, dtype=float), np.ascontiguousarray(boxes, dtype=float))
-    dist_sq = np.zeros((len(points), len(boxes)))
-    for d in range(3):
-        gap = np.maximum(boxes[None, :, 0, d] - points[:, None, d], points[:, None, d] - boxes[None, :, 1, d])
-        np.maximum(gap, 0.0, out=gap)
-        gap *= gap
-        dist_sq += gap
-    return np.sqrt(dist_sq)
+    return numpy_box_distance(points, boxes)
 
 
 class ExactResponse:
