@@ -423,8 +423,9 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
     mocap without take-off, rc or land.  Exceptions other than an emergency stop
     propagate, after landing every drone.
     """
+    from pgflow_cli.geometry import building_clearance
     from pgflow_cli.logs import mesh_records, start_log
-    from pgflow_cli.sim import building_clearance, targets_from_scenario
+    from pgflow_cli.sim import targets_from_scenario
     from pgflow_cli.tello import TelloError
 
     cfg = scenario.fly

@@ -423,7 +423,7 @@ class ContactMonitor:
       faster than the points move): nothing is computed.
 
     ``clearance`` must return the clearance, or a lower bound of it where it
-    is at least the radius (as :class:`pgflow_cli.sim.NearClearance` does).
+    is at least the radius (as :class:`pgflow_cli.geometry.NearClearance` does).
     Without ``clearance_bound`` and with buildings, every tick runs
     :func:`contacts` in full.
     """

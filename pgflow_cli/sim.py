@@ -20,24 +20,22 @@ import math
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Mapping, Protocol, Sequence
+from typing import TYPE_CHECKING, Callable, Mapping, Protocol, Sequence
 
 import numpy as np
 
 from pgflow_cli.loop import GuidanceLaw, LoopResult, MissionConfig, Poses, State, WallClock, scenario_loop
 from pgflow_cli.scenario import RandomWalkTarget, Scenario, SimConfig, WaypointTarget
 
-log = logging.getLogger(__name__)
+if TYPE_CHECKING:
+    from pgflow_cli.geometry import ClearanceFn
 
-#: clearance (m,) in metres of points (m, 3) to the nearest building; negative inside
-ClearanceFn = Callable[[np.ndarray], np.ndarray]
+log = logging.getLogger(__name__)
 
 # a random-walk step into a building is retried with this many fresh headings before standing still
 _MAX_HEADING_TRIES = 16
 # guards divisions by a zero vector norm
 _TINY = 1e-300
-# exact clearances are computed this many points at a time while searching for the smallest
-_MINIMUM_CHUNK = 64
 # loop times are k / rate_hz: comparisons of such times absorb their rounding
 _TIME_SLACK_S = 1e-9
 # State codes as plain ints: an IntEnum member lookup costs more than the array compare it feeds
@@ -354,94 +352,6 @@ def targets_from_scenario(scenario: Scenario, clearance: ClearanceFn | None = No
 
 # ------------------------------------------------------------------------ a run
 
-def building_clearance(meshes: Sequence, reach_m: float | None = None) -> ClearanceFn | None:
-    """Clearance (m,) of points (m, 3) to the nearest of ``meshes`` (negative inside); None without buildings.
-
-    ``meshes`` are :class:`pgflow_cli.geometry.BuildingMesh` or anything else with
-    a ``mesh`` trimesh in world ENU metres (a log's stored meshes).  With
-    ``reach_m`` the result is exact only where it is below ``reach_m``
-    (:class:`NearClearance`), which is all a per-tick contact check needs.
-    """
-    if not meshes:
-        return None
-    if reach_m is not None:
-        return NearClearance([m.mesh for m in meshes], reach_m)
-    from pgflow_cli.geometry import ClearanceField
-
-    return ClearanceField([m.mesh for m in meshes])
-
-
-class NearClearance:
-    """Building clearance that is exact near the buildings and a cheap lower bound elsewhere.
-
-    A point farther than ``reach_m`` from every building's bounding box gets
-    its signed distance to the nearest box, which never exceeds its true clearance;
-    so every answer below ``reach_m`` is exact, and an answer at or above it
-    guarantees at least that much room.  Exact distances come from one
-    :class:`pgflow_cli.geometry.ClearanceField` per building, evaluated only
-    for the points near it.  :meth:`lower_bound` is a cheaper bound still
-    (no exact distance at all), for checks that can do with less.
-    """
-
-    def __init__(self, meshes: Sequence, reach_m: float):
-        from pgflow_cli.geometry import ClearanceField, HullBounds
-
-        self.reach_m = float(reach_m)
-        self._low = np.array([m.bounds[0] for m in meshes], dtype=float)    # (B, 3)
-        self._high = np.array([m.bounds[1] for m in meshes], dtype=float)
-        self._fields = [ClearanceField([m]) for m in meshes]
-        self._hull_bounds = HullBounds(meshes)
-
-    def lower_bound(self, points: np.ndarray) -> np.ndarray:
-        """points (m, 3) -> (m,) a cheap lower bound of the clearance (m) at any distance (+inf without buildings).
-
-        The nearest building's :class:`pgflow_cli.geometry.HullBounds`: one
-        matrix product for all buildings. Rounding may lift it by ~1e-15 m per
-        metre of coordinates, which a caller's slack must absorb.
-        """
-        points = np.atleast_2d(np.asarray(points, dtype=float))
-        if not len(self._fields):
-            return np.full(len(points), np.inf)
-        return self._hull_bounds(points).min(axis=1)
-
-    def _box_distance(self, points: np.ndarray) -> np.ndarray:
-        """(m, B) signed distance of points (m, 3) to each building's bounding box (negative inside).
-
-        A closed mesh lies inside its box, so its signed distance is never below the box's.
-        """
-        gap = np.maximum(self._low - points[:, None, :], points[:, None, :] - self._high)   # (m, B, 3)
-        outside = np.linalg.norm(np.maximum(gap, 0.0), axis=2)
-        return outside + np.minimum(gap.max(axis=2), 0.0)
-
-    def __call__(self, points: np.ndarray) -> np.ndarray:
-        """points (m, 3) -> (m,) clearance, exact where below ``reach_m``."""
-        points = np.atleast_2d(np.asarray(points, dtype=float))
-        distance = self._box_distance(points)
-        near = distance < self.reach_m
-        for b in np.flatnonzero(near.any(axis=0)):
-            distance[near[:, b], b] = self._fields[b](points[near[:, b]])
-        return distance.min(axis=1)
-
-    def minimum(self, points: np.ndarray) -> float:
-        """The exact smallest clearance over points (m, 3), at any distance.
-
-        Points are visited nearest box first; since a box distance never
-        exceeds the clearance, the search stops once the boxes are farther
-        than the best clearance found.
-        """
-        points = np.atleast_2d(np.asarray(points, dtype=float))
-        distance = self._box_distance(points)
-        best = math.inf
-        for b, field in enumerate(self._fields):
-            order = np.argsort(distance[:, b], kind="stable")
-            for start in range(0, len(order), _MINIMUM_CHUNK):
-                chunk = order[start:start + _MINIMUM_CHUNK]
-                if distance[chunk[0], b] >= best:
-                    break
-                best = min(best, float(field(points[chunk]).min()))
-        return best
-
-
 @dataclass(frozen=True)
 class SimRun:
     """A finished simulated run: where its log is and how the loop ended."""
@@ -461,6 +371,7 @@ def run_sim(scenario: Scenario, meshes: Sequence | None = None, *, duration_s: f
     wall clock; ``guidance`` replaces PGFlow (tests fly other laws through
     the same loop); ``on_tick`` gets the loop time after every tick.
     """
+    from pgflow_cli.geometry import building_clearance
     from pgflow_cli.logs import mesh_records, start_log
 
     if meshes is None:
@@ -489,3 +400,12 @@ def run_sim(scenario: Scenario, meshes: Sequence | None = None, *, duration_s: f
         result = loop.run(duration_s)
     log.info("sim %s: %d ticks, %s, log in %s", scenario.name, result.ticks, result.reason, recorder.folder)
     return SimRun(recorder.folder, result)
+
+
+def __getattr__(name: str):
+    # replay.py takes NearClearance from here until its import names pgflow_cli.geometry (issue 11's merge)
+    if name == "NearClearance":
+        from pgflow_cli.geometry import NearClearance
+
+        return NearClearance
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 import trimesh
 
-from pgflow_cli.geometry import ClearanceField
+from pgflow_cli.geometry import ClearanceField, NearClearance
 from pgflow_cli.logs import LogWriter
 from pgflow_cli.loop import (Action, ContactMonitor, Loop, MissionConfig, Missions, SafetyResponse, State,
                              TickRecord, TickView)
 from pgflow_cli.scenario import SimConfig
-from pgflow_cli.sim import NearClearance, SimulatedDrones, TelloDynamics
+from pgflow_cli.sim import SimulatedDrones, TelloDynamics
 
 BOUNDS = np.array([[-3.0, -3.0, 0.0], [3.0, 3.0, 2.5]])
 

@@ -169,8 +169,7 @@ def test_random_walk_starting_inside_the_margin_moves_out():
 
 
 def test_near_clearance_is_exact_near_buildings_and_a_lower_bound_elsewhere():
-    from pgflow_cli.geometry import ClearanceField, box
-    from pgflow_cli.sim import NearClearance
+    from pgflow_cli.geometry import ClearanceField, NearClearance, box
 
     left = box((1.0, 1.0, 2.0), panel_size=0.5)
     right = box((1.0, 2.0, 1.0), panel_size=0.5)

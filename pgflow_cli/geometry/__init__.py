@@ -11,15 +11,15 @@
 - :mod:`~pgflow_cli.geometry.clearance`: every distance from points to the buildings.
 """
 
-from pgflow_cli.geometry.clearance import (ClearanceField, HullBounds, box_distance, clearance, inside_box,
-                                           signed_box_distance)
+from pgflow_cli.geometry.clearance import (ClearanceField, ClearanceFn, HullBounds, NearClearance, box_distance,
+                                           building_clearance, clearance, inside_box, signed_box_distance)
 from pgflow_cli.geometry.files import MESH_SUFFIXES, load_mesh_file
 from pgflow_cli.geometry.remesh import refine, remesh
 from pgflow_cli.geometry.scene import BuildingMesh, building_mesh, scene_meshes
 from pgflow_cli.geometry.shapes import SHAPES, Shape, box, cylinder, gate, grown, min_thickness, prism, torus, tunnel
 from pgflow_cli.geometry.solid import GeometryError
 
-__all__ = ["BuildingMesh", "ClearanceField", "GeometryError", "HullBounds", "MESH_SUFFIXES", "SHAPES", "Shape",
-           "box", "box_distance", "building_mesh", "clearance", "cylinder", "gate", "grown", "inside_box",
+__all__ = ["BuildingMesh", "ClearanceField", "ClearanceFn", "GeometryError", "HullBounds", "MESH_SUFFIXES",
+           "NearClearance", "SHAPES", "Shape", "box", "box_distance", "building_clearance", "building_mesh", "clearance", "cylinder", "gate", "grown", "inside_box",
            "load_mesh_file", "min_thickness", "prism", "refine", "remesh", "scene_meshes", "signed_box_distance",
            "torus", "tunnel"]

@@ -6,7 +6,9 @@
 - :class:`HullBounds`: lower bounds from each mesh's convex hull planes, one
   matrix product for all meshes;
 - :class:`ClearanceField` / :func:`clearance`: exact signed distances to closed
-  meshes, fast enough for every tick of the guidance loop.
+  meshes, fast enough for every tick of the guidance loop;
+- :class:`NearClearance` / :func:`building_clearance`: exact near the buildings
+  and a cheap bound farther out, which is all a per-tick contact check needs.
 
 Points are (m, 3) world ENU metres; distances are metres, negative inside.
 """
@@ -14,7 +16,8 @@ Points are (m, 3) world ENU metres; distances are metres, negative inside.
 from __future__ import annotations
 
 import logging
-from typing import Sequence
+import math
+from typing import Callable, Sequence
 
 import numpy as np
 import trimesh
@@ -241,3 +244,86 @@ def clearance(points: np.ndarray, meshes: Sequence[trimesh.Trimesh]) -> np.ndarr
     Builds a :class:`ClearanceField` each call; keep one when asking repeatedly.
     """
     return ClearanceField(meshes)(points)
+
+
+# ------------------------------------------------------------ per-tick clearance
+
+#: clearance (m,) in metres of points (m, 3) to the nearest building; negative inside
+ClearanceFn = Callable[[np.ndarray], np.ndarray]
+
+# exact clearances are computed this many points at a time while searching for the smallest
+_MINIMUM_CHUNK = 64
+
+
+def building_clearance(meshes: Sequence, reach_m: float | None = None) -> ClearanceFn | None:
+    """Clearance (m,) of points (m, 3) to the nearest of ``meshes`` (negative inside); None without buildings.
+
+    ``meshes`` are :class:`pgflow_cli.geometry.BuildingMesh` or anything else with
+    a ``mesh`` trimesh in world ENU metres (a log's stored meshes).  With
+    ``reach_m`` the result is exact only where it is below ``reach_m``
+    (:class:`NearClearance`), which is all a per-tick contact check needs.
+    """
+    if not meshes:
+        return None
+    if reach_m is not None:
+        return NearClearance([m.mesh for m in meshes], reach_m)
+    return ClearanceField([m.mesh for m in meshes])
+
+
+class NearClearance:
+    """Building clearance that is exact near the buildings and a cheap lower bound elsewhere.
+
+    A point farther than ``reach_m`` from every building's bounding box gets
+    its signed distance to the nearest box, which never exceeds its true clearance;
+    so every answer below ``reach_m`` is exact, and an answer at or above it
+    guarantees at least that much room.  Exact distances come from one
+    :class:`ClearanceField` per building, evaluated only
+    for the points near it.  :meth:`lower_bound` is a cheaper bound still
+    (no exact distance at all), for checks that can do with less.
+    """
+
+    def __init__(self, meshes: Sequence, reach_m: float):
+        self.reach_m = float(reach_m)
+        self._boxes = np.array([m.bounds for m in meshes], dtype=float).reshape(-1, 2, 3)   # (B, 2, 3)
+        self._fields = [ClearanceField([m]) for m in meshes]
+        self._hull_bounds = HullBounds(meshes)
+
+    def lower_bound(self, points: np.ndarray) -> np.ndarray:
+        """points (m, 3) -> (m,) a cheap lower bound of the clearance (m) at any distance (+inf without buildings).
+
+        The nearest building's :class:`HullBounds`: one matrix product for all
+        buildings. Rounding may lift it by ~1e-15 m per metre of coordinates,
+        which a caller's slack must absorb.
+        """
+        points = np.atleast_2d(np.asarray(points, dtype=float))
+        if not len(self._fields):
+            return np.full(len(points), np.inf)
+        return self._hull_bounds(points).min(axis=1)
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        """points (m, 3) -> (m,) clearance, exact where below ``reach_m``."""
+        points = np.atleast_2d(np.asarray(points, dtype=float))
+        distance = signed_box_distance(points, self._boxes)
+        near = distance < self.reach_m
+        for b in np.flatnonzero(near.any(axis=0)):
+            distance[near[:, b], b] = self._fields[b](points[near[:, b]])
+        return distance.min(axis=1)
+
+    def minimum(self, points: np.ndarray) -> float:
+        """The exact smallest clearance over points (m, 3), at any distance.
+
+        Points are visited nearest box first; since a box distance never
+        exceeds the clearance, the search stops once the boxes are farther
+        than the best clearance found.
+        """
+        points = np.atleast_2d(np.asarray(points, dtype=float))
+        distance = signed_box_distance(points, self._boxes)
+        best = math.inf
+        for b, field in enumerate(self._fields):
+            order = np.argsort(distance[:, b], kind="stable")
+            for start in range(0, len(order), _MINIMUM_CHUNK):
+                chunk = order[start:start + _MINIMUM_CHUNK]
+                if distance[chunk[0], b] >= best:
+                    break
+                best = min(best, float(field(points[chunk]).min()))
+        return best
