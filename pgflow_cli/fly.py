@@ -36,8 +36,9 @@ from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 
 import numpy as np
 
-from pgflow_cli.loop import (ContactMonitor, Event, GuidanceLaw, Loop, LoopResult, MissionConfig, Missions, Poses,
-                             State, TickRecord, WallClock)
+from pgflow_cli.contacts import ContactMonitor
+from pgflow_cli.loop import Event, GuidanceLaw, Loop, LoopResult, Poses, State, TickRecord, WallClock
+from pgflow_cli.missions import MissionConfig, Missions
 from pgflow_cli.safety import (Geofence, LandSwitch, MocapWatchdog, PreflightRefused, ProximityAlarm, Refusal,
                                TickClearance, check_batteries, check_mocap)
 
@@ -425,7 +426,7 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
     """
     from pgflow_cli.geometry import building_clearance
     from pgflow_cli.logs import mesh_records, start_log
-    from pgflow_cli.sim import targets_from_scenario
+    from pgflow_cli.missions import targets_from_scenario
     from pgflow_cli.tello import TelloError
 
     cfg = scenario.fly

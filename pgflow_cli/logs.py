@@ -43,7 +43,8 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 
 from pgflow_cli import __version__
-from pgflow_cli.loop import STATE_NAMES, Event, MissionConfig, TickRecord
+from pgflow_cli.loop import STATE_NAMES, Event, TickRecord
+from pgflow_cli.missions import MissionConfig
 
 if TYPE_CHECKING:
     import trimesh

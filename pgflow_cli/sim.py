@@ -1,15 +1,12 @@
-"""Simulated drones and moving targets for ``pgflow sim``.
+"""Simulated drones for ``pgflow sim``, and the simulated run itself.
 
 :class:`SimulatedDrones` behaves like a fleet of Tellos flown by velocity
 commands: a first-order velocity lag, a speed limit on the command, an
 acceleration limit, a land manoeuvre that descends to the ground, and
 optionally seeded Gaussian noise and latency on the poses it reports (the
 motion-capture view).  It is at once the :class:`~pgflow_cli.loop.PoseSource`
-and the :class:`~pgflow_cli.loop.CommandSink` of the shared loop.
-
-Moving targets are pure functions of time (:class:`WaypointPath`) or seeded
-walks stepped at the loop period (:class:`RandomWalk`), so the same scenario
-always gives the same target motion, in ``sim`` and in ``fly``.
+and the :class:`~pgflow_cli.loop.CommandSink` of the shared loop, which
+:func:`run_sim` runs as fast as the CPU allows (or paced to the wall clock).
 All positions are ENU metres, velocities m/s, times s.
 """
 
@@ -20,20 +17,17 @@ import math
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Mapping, Protocol, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
-from pgflow_cli.loop import GuidanceLaw, LoopResult, MissionConfig, Poses, State, WallClock, scenario_loop
-from pgflow_cli.scenario import RandomWalkTarget, Scenario, SimConfig, WaypointTarget
-
-if TYPE_CHECKING:
-    from pgflow_cli.geometry import ClearanceFn
+from pgflow_cli.loop import GuidanceLaw, LoopResult, Poses, State, WallClock
+from pgflow_cli.missions import MissionConfig, targets_from_scenario
+from pgflow_cli.run import scenario_loop
+from pgflow_cli.scenario import Scenario, SimConfig
 
 log = logging.getLogger(__name__)
 
-# a random-walk step into a building is retried with this many fresh headings before standing still
-_MAX_HEADING_TRIES = 16
 # guards divisions by a zero vector norm
 _TINY = 1e-300
 # loop times are k / rate_hz: comparisons of such times absorb their rounding
@@ -198,156 +192,6 @@ class SimulatedDrones:
             positions[on_ground, 2] = 0.0
             velocities[on_ground] = 0.0
         self.positions, self.velocities = positions, velocities
-
-
-# ---------------------------------------------------------------------- targets
-
-class TargetTrack(Protocol):
-    """A moving target: its position at loop time ``t`` and whether its motion has ended."""
-
-    def position(self, t: float) -> np.ndarray: ...
-
-    def finished(self, t: float) -> bool: ...
-
-
-class WaypointPath:
-    """A target moving at constant speed along straight legs between points.
-
-    Parameters
-    ----------
-    points : (m, 3) float
-        Path corners, m; the target is at ``points[0]`` at t = 0.
-    speed_mps : float
-        Speed along the path.
-    loop : bool
-        After the last point go back to the first and start again; otherwise stop there.
-    """
-
-    def __init__(self, points: np.ndarray, speed_mps: float, loop: bool):
-        self.points = np.asarray(points, dtype=float).reshape(-1, 3)
-        self.speed_mps = float(speed_mps)
-        self.loop = bool(loop)
-        corners = np.vstack([self.points, self.points[:1]]) if loop else self.points
-        legs = np.linalg.norm(np.diff(corners, axis=0), axis=1)
-        self._corners = corners
-        self._arc = np.concatenate([[0.0], np.cumsum(legs)])
-        self.length_m = float(self._arc[-1])
-
-    def position(self, t: float) -> np.ndarray:
-        s = self.speed_mps * max(t, 0.0)
-        if self.length_m == 0.0:
-            return self.points[0].copy()
-        s = math.fmod(s, self.length_m) if self.loop else min(s, self.length_m)
-        leg = int(np.clip(np.searchsorted(self._arc, s, side="right") - 1, 0, len(self._arc) - 2))
-        span = self._arc[leg + 1] - self._arc[leg]
-        f = (s - self._arc[leg]) / span if span > 0 else 0.0
-        return self._corners[leg] + f * (self._corners[leg + 1] - self._corners[leg])
-
-    def finished(self, t: float) -> bool:
-        return not self.loop and self.speed_mps * t >= self.length_m
-
-
-class RandomWalk:
-    """A seeded random walk at constant speed and altitude inside the arena.
-
-    Every ``hold_s`` the target picks a new horizontal heading; it reflects off
-    the arena walls shrunk by ``margin_m`` and refuses steps that bring it
-    within ``margin_m`` of a building (it retries other headings, and stands
-    still for a step when none is free).  The walk is stepped at ``dt_s`` from
-    t = 0, so it is a deterministic function of (seed, dt, scene).
-
-    Parameters
-    ----------
-    start : (3,) float
-        Initial position, m (the altitude stays ``start[2]``).
-    speed_mps, hold_s, seed : float, float, int
-    bounds : (2, 3) float
-        Arena [[xmin, ymin, zmin], [xmax, ymax, zmax]], m.
-    clearance : callable or None
-        Distance (m,) of points (m, 3) to the nearest building, negative inside.
-    margin_m, dt_s : float
-    """
-
-    def __init__(self, start: np.ndarray, speed_mps: float, hold_s: float, seed: int,
-                 bounds: np.ndarray, clearance: ClearanceFn | None, margin_m: float, dt_s: float):
-        self._position = np.asarray(start, dtype=float).reshape(3).copy()
-        self.step_m = float(speed_mps) * float(dt_s)
-        self.hold_s = float(hold_s)
-        self.dt_s = float(dt_s)
-        self.margin_m = float(margin_m)
-        self._clearance = clearance
-        bounds = np.asarray(bounds, dtype=float).reshape(2, 3)
-        low, high = bounds[0, :2] + margin_m, bounds[1, :2] - margin_m
-        middle = 0.5 * (bounds[0, :2] + bounds[1, :2])
-        self._low = np.where(low <= high, low, middle)
-        self._high = np.where(low <= high, high, middle)
-        self._rng = np.random.default_rng(seed)
-        self._heading = self._new_heading()
-        self._steps = 0
-        self._next_turn_step = self._turn_steps()
-        self._position_clearance = self._clear(self._position)
-
-    def _turn_steps(self) -> int:
-        return max(1, round(self.hold_s / self.dt_s))
-
-    def _new_heading(self) -> np.ndarray:
-        angle = self._rng.uniform(0.0, 2.0 * math.pi)
-        return np.array([math.cos(angle), math.sin(angle), 0.0])
-
-    def _clear(self, point: np.ndarray) -> float:
-        if self._clearance is None:
-            return math.inf
-        return float(self._clearance(point.reshape(1, 3))[0])
-
-    def _reflect(self, heading: np.ndarray) -> np.ndarray:
-        candidate = self._position[:2] + self.step_m * heading[:2]
-        outward = ((candidate > self._high) & (heading[:2] > 0)) | ((candidate < self._low) & (heading[:2] < 0))
-        heading = heading.copy()
-        heading[:2] = np.where(outward, -heading[:2], heading[:2])
-        return heading
-
-    def _step(self) -> None:
-        self._steps += 1
-        if self._steps >= self._next_turn_step:
-            self._heading = self._new_heading()
-            self._next_turn_step += self._turn_steps()
-        for _ in range(_MAX_HEADING_TRIES):
-            self._heading = self._reflect(self._heading)
-            candidate = self._position + self.step_m * self._heading
-            candidate_clearance = self._clear(candidate)
-            # a step is free if it keeps the margin, or at least moves away from the building
-            if candidate_clearance >= self.margin_m or candidate_clearance > self._position_clearance:
-                self._position = candidate
-                self._position_clearance = candidate_clearance
-                return
-            self._heading = self._new_heading()
-        log.debug("random walk boxed in at %s; standing still for a step", self._position)
-
-    def position(self, t: float) -> np.ndarray:
-        """Position at ``t`` (s); ``t`` must not decrease between calls."""
-        target_steps = round(t / self.dt_s)
-        while self._steps < target_steps:
-            self._step()
-        return self._position.copy()
-
-    def finished(self, t: float) -> bool:
-        return False
-
-
-def targets_from_scenario(scenario: Scenario, clearance: ClearanceFn | None = None,
-                          dt_s: float | None = None) -> Mapping[str, TargetTrack]:
-    """The scenario's targets by name, stepped at the loop period (or ``dt_s``)."""
-    dt_s = 1.0 / scenario.guidance.rate_hz if dt_s is None else dt_s
-    bounds = np.array(scenario.arena.bounds, dtype=float)
-    tracks: dict[str, TargetTrack] = {}
-    for target in scenario.targets:
-        if isinstance(target, WaypointTarget):
-            tracks[target.name] = WaypointPath(np.array(target.points), target.speed, target.loop)
-        elif isinstance(target, RandomWalkTarget):
-            tracks[target.name] = RandomWalk(np.array(target.start), target.speed, target.hold_s,
-                                             target.seed, bounds, clearance,
-                                             scenario.sim.target_margin_m, dt_s)
-    return tracks
 
 
 # ------------------------------------------------------------------------ a run

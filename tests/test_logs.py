@@ -11,7 +11,8 @@ import yaml
 from pgflow_cli import __version__
 from pgflow_cli.logs import (LOG_COLUMNS, SCHEMA_VERSION, LogError, LogWriter, MeshRecord, new_log_dir, read_events,
                              read_log, read_meshes, start_log)
-from pgflow_cli.loop import Event, MissionConfig, State, TickRecord
+from pgflow_cli.loop import Event, State, TickRecord
+from pgflow_cli.missions import MissionConfig
 from pgflow_cli.scenario import Scenario
 
 NAMES = ("red", "blue")

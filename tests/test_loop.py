@@ -3,10 +3,11 @@
 import numpy as np
 import pytest
 
-from pgflow_cli.loop import (Action, ContactMonitor, Loop, MissionConfig, Missions, SafetyResponse, State,
-                             contacts)
+from pgflow_cli.contacts import ContactMonitor, contacts
+from pgflow_cli.loop import Action, Loop, SafetyResponse, State
+from pgflow_cli.missions import MissionConfig, Missions, WaypointPath
 from pgflow_cli.scenario import SimConfig
-from pgflow_cli.sim import SimulatedDrones, WaypointPath
+from pgflow_cli.sim import SimulatedDrones
 
 RATE = 40.0
 DT = 1.0 / RATE

@@ -15,8 +15,9 @@ import trimesh
 
 from pgflow_cli.geometry import ClearanceField, NearClearance
 from pgflow_cli.logs import LogWriter
-from pgflow_cli.loop import (Action, ContactMonitor, Loop, MissionConfig, Missions, SafetyResponse, State,
-                             TickRecord, TickView)
+from pgflow_cli.contacts import ContactMonitor
+from pgflow_cli.loop import Action, Loop, SafetyResponse, State, TickRecord, TickView
+from pgflow_cli.missions import MissionConfig, Missions
 from pgflow_cli.scenario import SimConfig
 from pgflow_cli.sim import SimulatedDrones, TelloDynamics
 

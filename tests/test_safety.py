@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from pgflow_cli.fly import MocapPoses, sample_bodies
-from pgflow_cli.loop import Action, Loop, MissionConfig, Missions, Poses, State, TickView
+from pgflow_cli.loop import Action, Loop, Poses, State, TickView
+from pgflow_cli.missions import MissionConfig, Missions
 from pgflow_cli.natnet import RigidBodyPose
 from pgflow_cli.safety import (Geofence, LandSwitch, MocapWatchdog, PreflightRefused, ProximityAlarm, Refusal,
                                TickClearance, check_batteries, check_mocap, check_plan, geofence_box, inside_box)

@@ -7,7 +7,8 @@ import pytest
 
 from pgflow_cli.loop import State
 from pgflow_cli.scenario import SimConfig
-from pgflow_cli.sim import RandomWalk, SimulatedDrones, TelloDynamics, WaypointPath
+from pgflow_cli.missions import RandomWalk, WaypointPath
+from pgflow_cli.sim import SimulatedDrones, TelloDynamics
 
 DT = 1.0 / 40.0
 
