@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pgflow_cli.dynamics import TelloDynamics
 from pgflow_cli.fake_tello import LANDED, FakeTello, FakeTelloFaults, FakeTelloParams
-from pgflow_cli.sim import TelloDynamics
 
 log = logging.getLogger(__name__)
 

@@ -26,9 +26,9 @@ from typing import Protocol
 
 import numpy as np
 
+from pgflow_cli.dynamics import TelloDynamics
 from pgflow_cli.rc import RC_LIMIT, body_velocity, enu_velocity, wrap_angle
 from pgflow_cli.scenario.models import SimConfig
-from pgflow_cli.sim import TelloDynamics
 
 log = logging.getLogger(__name__)
 
@@ -128,7 +128,7 @@ class FakeTello:
                  params: FakeTelloParams = FakeTelloParams(),
                  faults: FakeTelloFaults = FakeTelloFaults(),
                  dynamics: VelocityModel | None = None):
-        """``dynamics`` defaults to the simulator's Tello model with ``SimConfig`` defaults."""
+        """``dynamics`` defaults to the simulated Tello model with ``SimConfig`` defaults."""
         self.ip, self.port = ip, port
         self.params, self.faults = params, faults
         self.dynamics: VelocityModel = (dynamics if dynamics is not None

@@ -13,13 +13,14 @@ import numpy as np
 import pytest
 import trimesh
 
+from pgflow_cli.contacts import ContactMonitor
+from pgflow_cli.dynamics import TelloDynamics
 from pgflow_cli.geometry import ClearanceField, NearClearance
 from pgflow_cli.logs import LogWriter
-from pgflow_cli.contacts import ContactMonitor
 from pgflow_cli.loop import Action, Loop, SafetyResponse, State, TickRecord, TickView
 from pgflow_cli.missions import MissionConfig, Missions
 from pgflow_cli.scenario import SimConfig
-from pgflow_cli.sim import SimulatedDrones, TelloDynamics
+from pgflow_cli.sim import SimulatedDrones
 
 BOUNDS = np.array([[-3.0, -3.0, 0.0], [3.0, 3.0, 2.5]])
 

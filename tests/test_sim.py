@@ -7,8 +7,9 @@ import pytest
 
 from pgflow_cli.loop import State
 from pgflow_cli.scenario import SimConfig
+from pgflow_cli.dynamics import TelloDynamics
 from pgflow_cli.missions import RandomWalk, WaypointPath
-from pgflow_cli.sim import SimulatedDrones, TelloDynamics
+from pgflow_cli.sim import SimulatedDrones
 
 DT = 1.0 / 40.0
 
