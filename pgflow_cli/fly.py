@@ -1,7 +1,8 @@
 """Real flights for ``pgflow fly``: the mocap pose source, the Tello command sink and the flight driver.
 
-``fly`` runs the same :class:`~pgflow_cli.loop.Loop` as ``sim``; only the two
-edges differ:
+``fly`` runs the same :class:`~pgflow_cli.loop.Loop` as ``sim``, set up and
+wired by the same :mod:`pgflow_cli.run` (missions, contact monitor, log);
+only the two edges differ, and fly adds its own safety monitors:
 
 * :class:`MocapPoses` (the pose source) reads the latest ENU pose of every
   drone's rigid body from a :class:`~pgflow_cli.natnet.NatNetClient`; the age
@@ -36,9 +37,9 @@ from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 
 import numpy as np
 
-from pgflow_cli.contacts import ContactMonitor
-from pgflow_cli.loop import Event, GuidanceLaw, Loop, LoopResult, Poses, State, TickRecord, WallClock
-from pgflow_cli.missions import MissionConfig, Missions
+from pgflow_cli.loop import Event, GuidanceLaw, LoopResult, Poses, State, TickRecord, WallClock
+from pgflow_cli.missions import MissionConfig
+from pgflow_cli.run import open_log, prepare, scenario_loop
 from pgflow_cli.safety import (Geofence, LandSwitch, MocapWatchdog, PreflightRefused, ProximityAlarm, Refusal,
                                TickClearance, check_batteries, check_mocap)
 
@@ -226,22 +227,6 @@ class TelloCommands:
         log.warning("emergency sent to every drone")
 
 
-class FlightMissions(Missions):
-    """Missions of a real flight: a landing drone whose mocap is lost also ends its mission.
-
-    ``lost()`` -> (N,) bool: the drone's pose has been stale for long enough that
-    it is down by its own land manoeuvre (see ``fly.lost_landing_s``); the log
-    never shows it landed, so the flight report counts it as not finished.
-    """
-
-    def __init__(self, *args, lost: Callable[[], np.ndarray], **kwargs):
-        super().__init__(*args, **kwargs)
-        self._lost = lost
-
-    def terminal(self) -> np.ndarray:
-        return super().terminal() | ((self.states == State.LANDING) & self._lost())
-
-
 # -------------------------------------------------------------- interruptions
 
 class EmergencyStop(Exception):
@@ -424,40 +409,22 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
     mocap without take-off, rc or land.  Exceptions other than an emergency stop
     propagate, after landing every drone.
     """
-    from pgflow_cli.geometry import building_clearance
-    from pgflow_cli.logs import mesh_records, start_log
-    from pgflow_cli.missions import targets_from_scenario
     from pgflow_cli.tello import TelloError
 
     cfg = scenario.fly
-    if meshes is None:
-        from pgflow_cli.geometry import scene_meshes
-
-        meshes = scene_meshes(scenario)
-    if guidance is None:
-        from pgflow_cli.guidance import Guidance
-
-        guidance = Guidance.from_scenario(scenario)
+    # the flight monitors ask "closer than radius + their margin?": the clearance is exact that far out
+    setup = prepare(scenario, meshes, guidance, mission, margin_m=max(cfg.building_margin_m, cfg.clearance_alarm_m))
     duration_s = cfg.duration_s if duration_s is None else float(duration_s)
-    mission = mission or MissionConfig.from_scenario(scenario)
-    names = tuple(d.name for d in scenario.drones)
+    names = setup.names
     radii = np.array([d.radius for d in scenario.drones])
     bounds = np.array(scenario.arena.bounds, dtype=float)
-    # monitors and a walking target only ask "closer than radius + margin?": exact within that reach is enough
-    reach_m = max(float(radii.max()) + max(cfg.building_margin_m, cfg.clearance_alarm_m),
-                  scenario.sim.target_margin_m)
-    near_clearance = building_clearance(meshes, reach_m=reach_m)
-    clearance = TickClearance(near_clearance) if near_clearance is not None else None
+    # one clearance call per tick, shared by every monitor that asks for it
+    clearance = TickClearance(setup.clearance) if setup.clearance is not None else None
 
     mocap = MocapPoses(client, [d.rigid_body for d in scenario.drones])
     sink = TelloCommands(fleet, names, mocap, cfg.mocap_hold_age_s, dry_run=dry_run)
     switch = LandSwitch(names, deadline_s=duration_s)
-    missions = FlightMissions(names, np.array([d.start for d in scenario.drones], dtype=float),
-                              [d.goals or () for d in scenario.drones], [d.follow for d in scenario.drones],
-                              targets_from_scenario(scenario, near_clearance), mission,
-                              lost=lambda: mocap.lost_for(cfg.mocap_land_age_s + cfg.lost_landing_s))
     monitors = (
-        ContactMonitor(names, radii, bounds, clearance),
         MocapWatchdog(names, cfg.mocap_hold_age_s, cfg.mocap_land_age_s),
         Geofence(names, radii, bounds, cfg.geofence_margin_m, clearance, cfg.building_margin_m, cfg.breach_hold_s),
         ProximityAlarm(names, radii, cfg.separation_alarm_m, cfg.clearance_alarm_m, clearance),
@@ -472,9 +439,13 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
                               "natnet": ".".join(map(str, preflight_result.server.natnet_version[:2]))}
     outcome, result, takeoff_s = "done", None, None
     wall0 = time.monotonic()
-    with start_log(out_dir, scenario, meshes=mesh_records(meshes), mission=mission, seed=None,
-                   source="fly-dry-run" if dry_run else "fly", command_line=command_line, extra=extra) as writer:
+    with open_log(setup, out_dir, seed=None, source="fly-dry-run" if dry_run else "fly", command_line=command_line,
+                  extra=extra) as writer:
         recorder = SummaryRecorder(writer)
+        # a landing drone lost this long is down by its own land manoeuvre: its mission is over
+        loop = scenario_loop(setup, source=mocap, sink=sink, monitors=monitors, clearance=clearance,
+                             lost=lambda: mocap.lost_for(cfg.mocap_land_age_s + cfg.lost_landing_s),
+                             recorder=recorder, clock=WallClock(), on_tick=on_tick)
         with FlightInterrupts(sink, switch) as interrupts:
             try:
                 takeoff_error = None
@@ -489,8 +460,6 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
                         takeoff_s = time.monotonic() - t0
                         recorder.write_events([Event(0.0, 0, "takeoff", names, f"airborne after {takeoff_s:.2f} s")])
                 if takeoff_error is None:
-                    loop = Loop(names, mocap, sink, guidance, missions, scenario.guidance.rate_hz,
-                                monitors=monitors, recorder=recorder, clock=WallClock(), on_tick=on_tick)
                     result = loop.run(duration_s + cfg.lost_landing_s)
                     outcome = result.reason
                 else:
@@ -508,7 +477,7 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
                 raise
             finally:
                 if interrupts.count < 2 and not sink.emergency_sent:
-                    sink.land(~missions.terminal())
+                    sink.land(~loop.missions.terminal())
                 interrupts.join()
     wall_s = time.monotonic() - wall0
     summary = _summary(recorder, mocap, sink, scenario.guidance.rate_hz, takeoff_s, wall_s, outcome,

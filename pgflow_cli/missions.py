@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Mapping, Protocol, Sequence
+from typing import TYPE_CHECKING, Callable, Mapping, Protocol, Sequence
 
 import numpy as np
 
@@ -69,13 +69,20 @@ class Missions:
     follow : sequence of N target names or None
     targets : mapping name -> TargetTrack (``position(t)``, ``finished(t)``)
     config : MissionConfig
+    lost : callable () -> (N,) bool, or None
+        The drones whose poses have been lost for so long that a landing one
+        is down by its own land manoeuvre (fly: for ``fly.mocap_land_age_s +
+        fly.lost_landing_s``): a landing drone that is lost ends its mission,
+        though the log never shows it landed (the flight report counts it as
+        not finished).  None (sim): a mission ends only as the log shows.
 
     ``states`` (N,) State codes and ``goal_index`` (N,) are read by the
     loop; they change only through :meth:`update` and :meth:`land`.
     """
 
     def __init__(self, names: Sequence[str], starts: np.ndarray, goals: Sequence[Sequence[Sequence[float]]],
-                 follow: Sequence[str | None], targets: Mapping[str, object], config: MissionConfig):
+                 follow: Sequence[str | None], targets: Mapping[str, TargetTrack], config: MissionConfig,
+                 lost: Callable[[], np.ndarray] | None = None):
         self.names = tuple(names)
         n = len(self.names)
         self.config = config
@@ -108,6 +115,7 @@ class Missions:
         self._not_follower = ~self.is_follower
         self._followers = np.flatnonzero(self.is_follower)                     # (F,) drone indices
         self._follower_targets = self._follow_index[self._followers]            # (F,) their target indices
+        self._lost = lost
 
     def _event(self, tick: int, t: float, kind: str, i: int, detail: str) -> Event:
         return Event(t, tick, kind, (self.names[i],), detail)
@@ -183,11 +191,13 @@ class Missions:
         return switch
 
     def terminal(self) -> np.ndarray:
-        """(N,) True where a drone's mission is over: landed, or a follower done at a stopped target."""
-        landed = self.states == _LANDED
+        """(N,) True where a drone's mission is over: landed, a follower done at a stopped target, or lost landing."""
+        over = self.states == _LANDED
+        if self._lost is not None:
+            over = over | ((self.states == _LANDING) & self._lost())
         if not len(self._followers):
-            return landed
-        return landed | (self.is_follower & (self.states == _HOVERING))
+            return over
+        return over | (self.is_follower & (self.states == _HOVERING))
 
 
 # ---------------------------------------------------------------------- targets

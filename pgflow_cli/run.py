@@ -1,37 +1,115 @@
-"""The run shared by ``sim`` and ``fly``: a scenario's drones, missions and contact checks wired into the loop."""
+"""The run shared by ``sim`` and ``fly`` (and a sweep): its preamble, its log and the one wiring of the loop.
+
+:func:`prepare` builds what every run of a scenario needs, in one place:
+the building meshes, the guidance law, the mission rules, the per-tick
+building clearance and the moving targets (a :class:`RunSetup`).
+:func:`open_log` starts the run's log folder from it, and
+:func:`scenario_loop` wires the scenario's missions and its contact monitor,
+each built once here, into :class:`pgflow_cli.loop.Loop` with the pose
+source, command sink and extra monitors of the mode (simulated drones; mocap,
+Tellos and the flight monitors of :mod:`pgflow_cli.safety`).
+"""
 
 from __future__ import annotations
 
-from typing import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 
 import numpy as np
 
 from pgflow_cli.contacts import ContactMonitor
 from pgflow_cli.loop import Clock, CommandSink, FlightRecorder, GuidanceLaw, Loop, PoseSource, SafetyMonitor
-from pgflow_cli.missions import MissionConfig, Missions
+from pgflow_cli.missions import MissionConfig, Missions, TargetTrack, targets_from_scenario
+
+if TYPE_CHECKING:
+    from pgflow_cli.geometry import ClearanceFn, NearClearance
+    from pgflow_cli.logs import LogWriter
+    from pgflow_cli.scenario import Scenario
 
 
-def scenario_loop(scenario, *, source: PoseSource, sink: CommandSink, guidance: GuidanceLaw,
-                  targets: Mapping[str, object], clearance: Callable[[np.ndarray], np.ndarray] | None,
-                  monitors: Sequence[SafetyMonitor] = (), recorder: FlightRecorder | None = None,
-                  clock: Clock | None = None, mission: MissionConfig | None = None,
-                  on_tick: Callable[[float], None] | None = None,
-                  clearance_bound: Callable[[np.ndarray], np.ndarray] | None = None) -> Loop:
-    """The loop for a scenario's drones and missions: what ``sim`` and ``fly`` both run.
+@dataclass(frozen=True)
+class RunSetup:
+    """What a run of ``scenario`` flies with (see :func:`prepare`)."""
 
-    The :class:`ContactMonitor` (collisions, geofence) always runs first;
-    ``monitors`` (fly's mocap watchdog, geofence response, Ctrl-C ...) run
-    after it.  ``targets`` maps target names to tracks
-    (:func:`pgflow_cli.missions.targets_from_scenario`); ``clearance`` is the
-    building clearance function, or None without buildings, and
-    ``clearance_bound`` an optional cheap lower bound of it that lets the
-    contact check skip it on ticks far from every building.
+    scenario: "Scenario"
+    meshes: Sequence                       # the building meshes (pgflow_cli.geometry.BuildingMesh)
+    guidance: GuidanceLaw
+    mission: MissionConfig
+    clearance: "NearClearance | None"      # exact below its reach_m, a lower bound beyond; None: no buildings
+    targets: Mapping[str, TargetTrack]
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(d.name for d in self.scenario.drones)
+
+
+def clearance_reach_m(scenario: "Scenario", margin_m: float = 0.0) -> float:
+    """How far from the buildings the per-tick clearance must be exact, m.
+
+    Contact checks ask "closer than the radius (plus ``margin_m``, a flight
+    monitor's own margin)?" and a walking target "closer than its margin?":
+    exact within the largest of these is all they need.
     """
-    names = [d.name for d in scenario.drones]
+    return max(max(d.radius for d in scenario.drones) + margin_m, scenario.sim.target_margin_m)
+
+
+def prepare(scenario: "Scenario", meshes: Sequence | None = None, guidance: GuidanceLaw | None = None,
+            mission: MissionConfig | None = None, *, margin_m: float = 0.0) -> RunSetup:
+    """The set-up of a run of ``scenario``: what ``sim`` and ``fly`` both fly with.
+
+    ``meshes`` are the scenario's building meshes (built if None);
+    ``guidance`` replaces PGFlow (tests fly other laws through the same
+    loop); ``mission`` replaces the scenario's mission rules; ``margin_m``
+    widens the reach where the clearance is exact (:func:`clearance_reach_m`).
+    """
+    from pgflow_cli.geometry import building_clearance
+
+    if meshes is None:
+        from pgflow_cli.geometry import scene_meshes
+
+        meshes = scene_meshes(scenario)
+    if guidance is None:
+        from pgflow_cli.guidance import Guidance
+
+        guidance = Guidance.from_scenario(scenario)
+    mission = mission or MissionConfig.from_scenario(scenario)
+    clearance = building_clearance(meshes, reach_m=clearance_reach_m(scenario, margin_m))
+    return RunSetup(scenario, meshes, guidance, mission, clearance, targets_from_scenario(scenario, clearance))
+
+
+def open_log(setup: RunSetup, out_dir: str | Path, *, seed: int | None, source: str, command_line: str,
+             extra: dict) -> "LogWriter":
+    """Create the run's log folder (scenario, meshes, mission rules in its sidecar files); return the writer."""
+    from pgflow_cli.logs import mesh_records, start_log
+
+    return start_log(out_dir, setup.scenario, meshes=mesh_records(setup.meshes), mission=setup.mission, seed=seed,
+                     source=source, command_line=command_line, extra=extra)
+
+
+def scenario_loop(setup: RunSetup, *, source: PoseSource, sink: CommandSink, monitors: Sequence[SafetyMonitor] = (),
+                  clearance: "ClearanceFn | None" = None, lost: Callable[[], np.ndarray] | None = None,
+                  recorder: FlightRecorder | None = None, clock: Clock | None = None,
+                  on_tick: Callable[[float], None] | None = None) -> Loop:
+    """The loop of ``setup``'s scenario: the one wiring ``sim`` and ``fly`` both run.
+
+    The scenario's :class:`~pgflow_cli.missions.Missions` (``lost`` as there)
+    and its :class:`~pgflow_cli.contacts.ContactMonitor` (collisions,
+    geofence breaches) are built here; the contact monitor runs first,
+    ``monitors`` (fly's mocap watchdog, geofence response, Ctrl-C ...) after
+    it.  The contact monitor skips the ticks that ``setup.clearance``'s cheap
+    lower bound shows are far from every building, and asks ``clearance``
+    (default ``setup.clearance``; the same values through a memo that fly's
+    monitors share) on the others.
+    """
+    scenario = setup.scenario
+    names = list(setup.names)
     starts = np.array([d.start for d in scenario.drones], dtype=float)
     missions = Missions(names, starts, [d.goals or () for d in scenario.drones], [d.follow for d in scenario.drones],
-                        targets, mission or MissionConfig.from_scenario(scenario))
+                        setup.targets, setup.mission, lost=lost)
+    near = setup.clearance
     contact = ContactMonitor(names, np.array([d.radius for d in scenario.drones]),
-                             np.array(scenario.arena.bounds, dtype=float), clearance, clearance_bound)
-    return Loop(names, source, sink, guidance, missions, scenario.guidance.rate_hz, monitors=(contact, *monitors),
-                recorder=recorder, clock=clock, on_tick=on_tick)
+                             np.array(scenario.arena.bounds, dtype=float), near if clearance is None else clearance,
+                             near.lower_bound if near is not None else None)
+    return Loop(names, source, sink, setup.guidance, missions, scenario.guidance.rate_hz,
+                monitors=(contact, *monitors), recorder=recorder, clock=clock, on_tick=on_tick)

@@ -23,8 +23,8 @@ import numpy as np
 
 from pgflow_cli.dynamics import TelloDynamics
 from pgflow_cli.loop import GuidanceLaw, LoopResult, Poses, State, WallClock
-from pgflow_cli.missions import MissionConfig, targets_from_scenario
-from pgflow_cli.run import scenario_loop
+from pgflow_cli.missions import MissionConfig
+from pgflow_cli.run import open_log, prepare, scenario_loop
 from pgflow_cli.scenario import Scenario, SimConfig
 
 log = logging.getLogger(__name__)
@@ -166,32 +166,14 @@ def run_sim(scenario: Scenario, meshes: Sequence | None = None, *, duration_s: f
     wall clock; ``guidance`` replaces PGFlow (tests fly other laws through
     the same loop); ``on_tick`` gets the loop time after every tick.
     """
-    from pgflow_cli.geometry import building_clearance
-    from pgflow_cli.logs import mesh_records, start_log
-
-    if meshes is None:
-        from pgflow_cli.geometry import scene_meshes
-
-        meshes = scene_meshes(scenario)
-    if guidance is None:
-        from pgflow_cli.guidance import Guidance
-
-        guidance = Guidance.from_scenario(scenario)
+    setup = prepare(scenario, meshes, guidance, mission)
     duration_s = scenario.sim.duration_s if duration_s is None else float(duration_s)
     seed = scenario.sim.seed if seed is None else int(seed)
-    mission = mission or MissionConfig.from_scenario(scenario)
-    # contact checks and the walking target only ask "closer than this?": exact within that reach is enough
-    reach_m = max([d.radius for d in scenario.drones] + [scenario.sim.target_margin_m])
-    clearance = building_clearance(meshes, reach_m=reach_m)
     drones = SimulatedDrones.from_scenario(scenario, seed)
-    with start_log(out_dir, scenario, meshes=mesh_records(meshes), mission=mission, seed=seed, source="sim",
-                   command_line=command_line,
-                   extra={"duration_s": duration_s, "realtime": realtime}) as recorder:
-        loop = scenario_loop(scenario, source=drones, sink=drones, guidance=guidance,
-                             targets=targets_from_scenario(scenario, clearance), clearance=clearance,
-                             clearance_bound=clearance.lower_bound if clearance is not None else None,
-                             recorder=recorder, clock=WallClock() if realtime else None, mission=mission,
-                             on_tick=on_tick)
+    with open_log(setup, out_dir, seed=seed, source="sim", command_line=command_line,
+                  extra={"duration_s": duration_s, "realtime": realtime}) as recorder:
+        loop = scenario_loop(setup, source=drones, sink=drones, recorder=recorder,
+                             clock=WallClock() if realtime else None, on_tick=on_tick)
         result = loop.run(duration_s)
     log.info("sim %s: %d ticks, %s, log in %s", scenario.name, result.ticks, result.reason, recorder.folder)
     return SimRun(recorder.folder, result)
