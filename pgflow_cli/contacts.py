@@ -3,17 +3,21 @@
 :func:`contacts` flags drone-drone and drone-building collisions, ground
 contacts and arena breaches of positions (..., N, 3); :class:`ContactMonitor`
 is the loop's safety monitor that records them as events when they begin,
-skipping the ticks that surely have none.  All positions are ENU metres.
+skipping the ticks that surely have none; :func:`inside_box` is the one
+point-in-box test (arena, geofence).  All positions are ENU metres.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
 from pgflow_cli.loop import Event, SafetyResponse, State, TickView
+
+if TYPE_CHECKING:
+    from pgflow_cli.geometry import ClearanceFn
 
 # State code as a plain int for the per-tick array compares (an IntEnum member lookup costs more than they do)
 _LANDED = int(State.LANDED)
@@ -44,8 +48,7 @@ def _pairs(positions: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.nda
 
 
 def contacts(positions: np.ndarray, radii: np.ndarray, bounds: np.ndarray,
-             clearance: Callable[[np.ndarray], np.ndarray] | None,
-             landed: np.ndarray | None = None) -> Contacts:
+             clearance: ClearanceFn | None, landed: np.ndarray | None = None) -> Contacts:
     """Collision and geofence flags of ``positions`` (..., N, 3) for drones of ``radii`` (N,) m.
 
     ``bounds`` (2, 3) is the arena box; ``clearance`` maps points (m, 3) to
@@ -73,6 +76,15 @@ def contacts(positions: np.ndarray, radii: np.ndarray, bounds: np.ndarray,
         ground &= airborne
     outside = np.logical_or.reduce(low | (positions > bounds[1]), axis=-1)   # np.any, without its overhead
     return Contacts(separation, gap, pair, building, ground, outside)
+
+
+def inside_box(points: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """(..., 3) points -> (...,) True where inside ``box`` (2, 3) (its low and high corner), faces included.
+
+    NaN (a lost pose) is outside.
+    """
+    points = np.asarray(points, dtype=float)
+    return np.logical_and.reduce((points >= box[0]) & (points <= box[1]), axis=-1)   # np.all, without its overhead
 
 
 class ContactMonitor:
@@ -103,8 +115,7 @@ class ContactMonitor:
     """
 
     def __init__(self, names: Sequence[str], radii: np.ndarray, bounds: np.ndarray,
-                 clearance: Callable[[np.ndarray], np.ndarray] | None,
-                 clearance_bound: Callable[[np.ndarray], np.ndarray] | None = None):
+                 clearance: ClearanceFn | None, clearance_bound: ClearanceFn | None = None):
         self.names = tuple(names)
         self.radii = np.asarray(radii, dtype=float)
         self.bounds = np.asarray(bounds, dtype=float)
@@ -114,10 +125,10 @@ class ContactMonitor:
         self._skips = clearance is None or clearance_bound is not None
         self._building_floor = self.radii + CLEARANCE_BOUND_SLACK_M               # (N,) m
         self._pair_floor = self.radii[:, None] + self.radii[None, :] + CLEARANCE_BOUND_SLACK_M   # (N, N) m
-        # inside this box nothing is outside the arena or below the ground
-        self._inner_low = self.bounds[0].copy()
-        self._inner_low[2] = max(self._inner_low[2], 0.0)
-        self._inner_high = self.bounds[1].copy()
+        # inside this box (2, 3) nothing is outside the arena or below the ground
+        self._inner = self.bounds.copy()
+        self._inner[0, 2] = max(self._inner[0, 2], 0.0)
+        self._inner_low, self._inner_high = self._inner
         # (N,) m^2 the square of how far each drone may move from _room_at with no contact (0: no room, none yet)
         self._room_sq = np.zeros(n)
         self._room_at = np.zeros((n, 3))   # (N, 3) m
@@ -133,8 +144,7 @@ class ContactMonitor:
 
     def _inside(self, positions: np.ndarray) -> bool:
         """True when all ``positions`` (N, 3) are inside the arena at or above z = 0 (NaN is not)."""
-        inside = (positions >= self._inner_low) & (positions <= self._inner_high)
-        return np.count_nonzero(inside) == inside.size
+        return np.count_nonzero(inside_box(positions, self._inner)) == len(positions)
 
     def _keep_room(self, positions: np.ndarray, clearance_low: np.ndarray, separation: np.ndarray,
                    states: np.ndarray) -> None:

@@ -174,12 +174,6 @@ class TelloCommands:
         self._rc_span = np.full((2, len(self.names)), math.nan)  # monotonic time of the first and last rc
         self.emergency_sent = False
 
-    @property
-    def land_sent(self) -> np.ndarray:
-        """(N,) True where ``land`` was sent (or would have been, in a dry run)."""
-        with self._lock:
-            return self._land_sent.copy()
-
     def send(self, t: float, commands: np.ndarray, states: np.ndarray) -> None:
         states = np.asarray(states)
         self.land((states == State.LANDING) | (states == State.LANDED))

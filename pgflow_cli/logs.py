@@ -59,7 +59,6 @@ LOG_COLUMNS = ("tick", "t", "drone", "x", "y", "z", "vx", "vy", "vz", "cmd_vx", 
                "goal_x", "goal_y", "goal_z", "state", "goal_index", "mocap_age")
 EVENT_COLUMNS = ("t", "tick", "kind", "drones", "detail")
 TICK_COLUMNS = ("tick", "t", "loop_ms", "guidance_ms", "late_ms")
-_FLOAT_COLUMNS = LOG_COLUMNS[3:15]
 _STATE_CODES = {name: code for code, name in enumerate(STATE_NAMES)}
 # at most this many line numbers are listed in a warning about skipped rows
 _LISTED_LINES = 5

@@ -36,8 +36,9 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-# a duration of exactly k ticks must not lose its last tick to rounding (0.3 * 40 = 11.999...)
-_TICK_SLACK = 1e-9
+#: loop times are k / rate_hz and durations whole numbers of ticks: comparisons of them (in s, or in ticks) absorb
+#: their rounding with this, far above float64 rounding and far below a tick (0.3 s at 40 Hz is 11.999... ticks)
+LOOP_TIME_SLACK = 1e-9
 
 
 class State(IntEnum):
@@ -278,7 +279,7 @@ class Loop:
 
     def _run(self, duration_s: float) -> LoopResult:
         dt = 1.0 / self.rate_hz
-        last_tick = math.floor(duration_s * self.rate_hz + _TICK_SLACK)
+        last_tick = math.floor(duration_s * self.rate_hz + LOOP_TIME_SLACK)
         timing = LoopTiming()
         all_events: list[Event] = []
         start = self.clock.now() if self.clock is not None else 0.0

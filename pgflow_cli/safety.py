@@ -33,20 +33,18 @@ import logging
 import math
 import threading
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
-from pgflow_cli.loop import Action, Event, SafetyResponse, State, TickView
+from pgflow_cli.contacts import inside_box
+from pgflow_cli.loop import LOOP_TIME_SLACK, Action, Event, SafetyResponse, State, TickView
 from pgflow_cli.scenario import WaypointTarget
 
+if TYPE_CHECKING:
+    from pgflow_cli.geometry import ClearanceFn
+
 log = logging.getLogger(__name__)
-
-#: clearance (m,) in metres of points (m, 3) to the nearest building; negative inside
-ClearanceFn = Callable[[np.ndarray], np.ndarray]
-
-# staged responses compare loop times; this absorbs the rounding of tick / rate
-_TIME_EPS_S = 1e-9
 
 
 # ------------------------------------------------------------------ refusals
@@ -93,12 +91,6 @@ def geofence_box(bounds: np.ndarray, margin_m: float) -> np.ndarray:
     box = bounds + np.array([[margin_m, margin_m, 0.0], [-margin_m, -margin_m, -margin_m]])
     box[0, 2] = -math.inf
     return box
-
-
-def inside_box(points: np.ndarray, box: np.ndarray) -> np.ndarray:
-    """(..., 3) points -> (...,) True where inside ``box`` (2, 3), faces included; NaN is outside."""
-    points = np.asarray(points, dtype=float)
-    return np.all((points >= box[0]) & (points <= box[1]), axis=-1)
 
 
 # ------------------------------------------------------------------ pre-flight
@@ -249,7 +241,7 @@ class Geofence:
         breach = _airborne(view.states) & (outside | near)
         begun = breach & np.isnan(self._since)
         self._since = np.where(breach, np.where(begun, view.t, self._since), math.nan)
-        land = breach & (view.t - self._since >= self.hold_s - _TIME_EPS_S)
+        land = breach & (view.t - self._since >= self.hold_s - LOOP_TIME_SLACK)
         def where(i: int) -> str:
             why = "outside the geofence" if outside[i] else "too close to a building"
             return "{} at ({:.2f}, {:.2f}, {:.2f}) m".format(why, *view.positions[i])
@@ -332,7 +324,7 @@ class LandSwitch:
             return self._reason is not None
 
     def check(self, view: TickView) -> SafetyResponse:
-        if self.deadline_s is not None and view.t >= self.deadline_s - _TIME_EPS_S:
+        if self.deadline_s is not None and view.t >= self.deadline_s - LOOP_TIME_SLACK:
             self.trigger(f"flight time {self.deadline_s:g} s is over")
         n = len(self.names)
         if not self.triggered:

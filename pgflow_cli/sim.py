@@ -22,15 +22,13 @@ from typing import Callable, Sequence
 import numpy as np
 
 from pgflow_cli.dynamics import TelloDynamics
-from pgflow_cli.loop import GuidanceLaw, LoopResult, Poses, State, WallClock
+from pgflow_cli.loop import LOOP_TIME_SLACK, GuidanceLaw, LoopResult, Poses, State, WallClock
 from pgflow_cli.missions import MissionConfig
 from pgflow_cli.run import open_log, prepare, scenario_loop
 from pgflow_cli.scenario import Scenario, SimConfig
 
 log = logging.getLogger(__name__)
 
-# loop times are k / rate_hz: comparisons of such times absorb their rounding
-_TIME_SLACK_S = 1e-9
 # State codes as plain ints: an IntEnum member lookup costs more than the array compare it feeds
 _LANDING, _LANDED = int(State.LANDING), int(State.LANDED)
 
@@ -87,7 +85,7 @@ class SimulatedDrones:
     def poses(self, t: float) -> Poses:
         """Advance the physics to time ``t`` (s) and return what mocap would report."""
         self._advance(t)
-        seen_by = t - self.config.mocap_latency_s + _TIME_SLACK_S
+        seen_by = t - self.config.mocap_latency_s + LOOP_TIME_SLACK
         seen_time, seen_pos, seen_vel = self._history[0]
         for when, pos, vel in self._history:
             if when > seen_by:

@@ -12,12 +12,13 @@ import threading
 import numpy as np
 import pytest
 
+from pgflow_cli.contacts import inside_box
 from pgflow_cli.fly import MocapPoses, sample_bodies
 from pgflow_cli.loop import Action, Loop, Poses, State, TickView
 from pgflow_cli.missions import MissionConfig, Missions
 from pgflow_cli.natnet import RigidBodyPose
 from pgflow_cli.safety import (Geofence, LandSwitch, MocapWatchdog, PreflightRefused, ProximityAlarm, Refusal,
-                               TickClearance, check_batteries, check_mocap, check_plan, geofence_box, inside_box)
+                               TickClearance, check_batteries, check_mocap, check_plan, geofence_box)
 from pgflow_cli.scenario import SimConfig, load_scenario
 from pgflow_cli.sim import SimulatedDrones
 
