@@ -18,7 +18,8 @@ only the two edges differ, and fly adds its own safety monitors:
 the loop paced to the wall clock with the safety monitors of
 :mod:`pgflow_cli.safety`, and lands everything that is still up however the
 loop ends.  While it runs, the first SIGINT (Ctrl-C) or SIGTERM lands every
-drone, the second sends ``emergency`` to every drone and stops the loop.
+drone, the second sends ``emergency`` to every drone and stops the loop
+(:class:`~pgflow_cli.safety.FlightInterrupts`).
 
 All positions ENU metres, velocities m/s, times s.
 """
@@ -28,7 +29,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -40,8 +40,8 @@ import numpy as np
 from pgflow_cli.loop import Event, GuidanceLaw, LoopResult, Poses, State, TickRecord, WallClock
 from pgflow_cli.missions import MissionConfig
 from pgflow_cli.run import open_log, prepare, scenario_loop
-from pgflow_cli.safety import (Geofence, LandSwitch, MocapWatchdog, PreflightRefused, ProximityAlarm, Refusal,
-                               TickClearance, check_batteries, check_mocap)
+from pgflow_cli.safety import (EmergencyStop, FlightInterrupts, Geofence, LandSwitch, MocapWatchdog, PreflightRefused,
+                               ProximityAlarm, Refusal, TickClearance, check_batteries, check_mocap)
 
 if TYPE_CHECKING:
     from pgflow_cli.natnet import NatNetClient, RigidBodyPose, ServerInfo
@@ -49,11 +49,6 @@ if TYPE_CHECKING:
     from pgflow_cli.tello import TelloFleet
 
 log = logging.getLogger(__name__)
-
-#: signals that land every drone (first) and send emergency (second) during a flight
-FLIGHT_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-#: how long the end of a flight waits for the threads that sent land/emergency from a signal, s
-_SIGNAL_THREAD_JOIN_S = 2.0
 
 
 # ----------------------------------------------------------------- mocap side
@@ -219,61 +214,6 @@ class TelloCommands:
         if not self.dry_run:
             self.fleet.emergency_all()
         log.warning("emergency sent to every drone")
-
-
-# -------------------------------------------------------------- interruptions
-
-class EmergencyStop(Exception):
-    """The second interrupt of a flight: emergency was sent to every drone."""
-
-
-class FlightInterrupts:
-    """Staged signal handling during a flight (a context manager; main thread only).
-
-    First signal: ``switch.trigger`` (the loop lands everyone and watches them
-    down) and ``sink.land_all()`` at once.  Second: ``sink.emergency()`` and
-    :class:`EmergencyStop` is raised in the loop.  Fleet calls go through
-    threads: a signal handler runs in the main thread, possibly while the loop
-    holds the fleet's send lock.
-    """
-
-    def __init__(self, sink: TelloCommands, switch: LandSwitch, signals: Sequence[int] = FLIGHT_SIGNALS):
-        self.sink, self.switch, self.signals = sink, switch, tuple(signals)
-        self.count = 0
-        self._previous: dict[int, object] = {}
-        self._threads: list[threading.Thread] = []
-
-    def _run(self, target: Callable[[], object]) -> None:
-        thread = threading.Thread(target=target, name="flight-interrupt", daemon=True)
-        self._threads.append(thread)
-        thread.start()
-
-    def handle(self, signum: int, frame=None) -> None:
-        self.count += 1
-        name = signal.Signals(signum).name
-        if self.count == 1:
-            log.warning("%s: landing every drone (again for emergency)", name)
-            self.switch.trigger(f"{name} received")
-            self._run(self.sink.land_all)
-            return
-        self._run(self.sink.emergency)
-        raise EmergencyStop(f"{name} received twice: emergency sent to every drone")
-
-    def join(self) -> None:
-        for thread in self._threads:
-            thread.join(_SIGNAL_THREAD_JOIN_S)
-
-    def __enter__(self) -> "FlightInterrupts":
-        if threading.current_thread() is threading.main_thread():
-            for sig in self.signals:
-                self._previous[sig] = signal.signal(sig, self.handle)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for sig, previous in self._previous.items():
-            signal.signal(sig, previous)
-        self._previous.clear()
-        self.join()
 
 
 # ---------------------------------------------------------------- pre-flight

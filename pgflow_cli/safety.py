@@ -24,16 +24,20 @@ condition begins or ends, never every tick):
   or when the flight time is over.
 
 Drones that are landing or landed are left alone by every monitor: the land
-manoeuvre is the drone's own.  All positions ENU metres, times seconds.
+manoeuvre is the drone's own.  :class:`FlightInterrupts` turns Ctrl-C into
+those requests: the first SIGINT or SIGTERM of a flight trips the
+:class:`LandSwitch` and lands every drone, the second sends ``emergency``.
+All positions ENU metres, times seconds.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import signal
 import threading
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING, Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -45,6 +49,11 @@ if TYPE_CHECKING:
     from pgflow_cli.geometry import ClearanceFn
 
 log = logging.getLogger(__name__)
+
+#: signals that land every drone (first) and send emergency (second) during a flight
+FLIGHT_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+#: how long the end of a flight waits for the threads that sent land/emergency from a signal, s
+_SIGNAL_THREAD_JOIN_S = 2.0
 
 
 # ------------------------------------------------------------------ refusals
@@ -366,3 +375,66 @@ class TickClearance:
             self._gaps = np.asarray(self._clearance(points), dtype=float)
             self._points = points.copy()
         return self._gaps.copy()
+
+
+# -------------------------------------------------------------- interruptions
+
+class StopSink(Protocol):
+    """Where the interrupts stop a flight (:class:`pgflow_cli.fly.TelloCommands`): both calls never block."""
+
+    def land_all(self) -> tuple[str, ...]: ...
+
+    def emergency(self) -> None: ...
+
+
+class EmergencyStop(Exception):
+    """The second interrupt of a flight: emergency was sent to every drone."""
+
+
+class FlightInterrupts:
+    """Staged signal handling during a flight (a context manager; main thread only).
+
+    First signal: ``switch.trigger`` (the loop lands everyone and watches them
+    down) and ``sink.land_all()`` at once.  Second: ``sink.emergency()`` and
+    :class:`EmergencyStop` is raised in the loop.  Fleet calls go through
+    threads: a signal handler runs in the main thread, possibly while the loop
+    holds the fleet's send lock.
+    """
+
+    def __init__(self, sink: StopSink, switch: LandSwitch, signals: Sequence[int] = FLIGHT_SIGNALS):
+        self.sink, self.switch, self.signals = sink, switch, tuple(signals)
+        self.count = 0
+        self._previous: dict[int, object] = {}
+        self._threads: list[threading.Thread] = []
+
+    def _run(self, target: Callable[[], object]) -> None:
+        thread = threading.Thread(target=target, name="flight-interrupt", daemon=True)
+        self._threads.append(thread)
+        thread.start()
+
+    def handle(self, signum: int, frame=None) -> None:
+        self.count += 1
+        name = signal.Signals(signum).name
+        if self.count == 1:
+            log.warning("%s: landing every drone (again for emergency)", name)
+            self.switch.trigger(f"{name} received")
+            self._run(self.sink.land_all)
+            return
+        self._run(self.sink.emergency)
+        raise EmergencyStop(f"{name} received twice: emergency sent to every drone")
+
+    def join(self) -> None:
+        for thread in self._threads:
+            thread.join(_SIGNAL_THREAD_JOIN_S)
+
+    def __enter__(self) -> "FlightInterrupts":
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.signals:
+                self._previous[sig] = signal.signal(sig, self.handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
+        self._previous.clear()
+        self.join()
