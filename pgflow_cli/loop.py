@@ -367,13 +367,14 @@ class Loop:
         return LoopResult(tick + 1, t, reason, tuple(all_events), timing)
 
 
-# replay.py and its tests still take these from here; once they import them from their modules this goes
-_MOVED = {"contacts": "pgflow_cli.contacts", "MissionConfig": "pgflow_cli.missions"}
-
-
 def __getattr__(name: str):
-    if name in _MOVED:
-        import importlib
+    # replay.py and test_replay.py still import these two from here: this goes once they name their new modules
+    if name == "contacts":
+        from pgflow_cli.contacts import contacts
 
-        return getattr(importlib.import_module(_MOVED[name]), name)
+        return contacts
+    if name == "MissionConfig":
+        from pgflow_cli.missions import MissionConfig
+
+        return MissionConfig
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -4,7 +4,7 @@
 per tick (vectorised over drones) under the rules of a :class:`MissionConfig`.
 Moving targets are pure functions of time (:class:`WaypointPath`) or seeded
 walks stepped at the loop period (:class:`RandomWalk`), so the same scenario
-always gives the same target motion, in ``sim``, in ``fly`` and in the arena.
+always gives the same target motion in ``sim`` and in ``fly``.
 All positions are ENU metres, velocities m/s, times s.
 """
 

@@ -178,7 +178,7 @@ def run_sim(scenario: Scenario, meshes: Sequence | None = None, *, duration_s: f
 
 
 def __getattr__(name: str):
-    # replay.py takes NearClearance from here until its import names pgflow_cli.geometry (issue 11's merge)
+    # replay.py still imports NearClearance from here: this goes once it names pgflow_cli.geometry
     if name == "NearClearance":
         from pgflow_cli.geometry import NearClearance
 
