@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from pgflow_cli.scenario import SimConfig
+    from pgflow_cli.scenario.models import SimConfig
 
 # guards divisions by a zero vector norm
 _TINY = 1e-300

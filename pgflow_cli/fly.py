@@ -45,7 +45,7 @@ from pgflow_cli.safety import (EmergencyStop, FlightInterrupts, Geofence, LandSw
 
 if TYPE_CHECKING:
     from pgflow_cli.natnet import NatNetClient, RigidBodyPose, ServerInfo
-    from pgflow_cli.scenario import Scenario
+    from pgflow_cli.scenario.models import Scenario
     from pgflow_cli.tello import TelloFleet
 
 log = logging.getLogger(__name__)

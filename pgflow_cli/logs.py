@@ -49,7 +49,7 @@ from pgflow_cli.missions import MissionConfig
 if TYPE_CHECKING:
     import trimesh
 
-    from pgflow_cli.scenario import Scenario
+    from pgflow_cli.scenario.models import Scenario
 
 log = logging.getLogger(__name__)
 

@@ -365,16 +365,3 @@ class Loop:
                 reason = "done"
                 break
         return LoopResult(tick + 1, t, reason, tuple(all_events), timing)
-
-
-def __getattr__(name: str):
-    # replay.py and test_replay.py still import these two from here: this goes once they name their new modules
-    if name == "contacts":
-        from pgflow_cli.contacts import contacts
-
-        return contacts
-    if name == "MissionConfig":
-        from pgflow_cli.missions import MissionConfig
-
-        return MissionConfig
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Callable, Mapping, Protocol, Sequence
 import numpy as np
 
 from pgflow_cli.loop import Event, State
-from pgflow_cli.scenario import RandomWalkTarget, Scenario, WaypointTarget
+from pgflow_cli.scenario.models import RandomWalkTarget, Scenario, WaypointTarget
 
 if TYPE_CHECKING:
     from pgflow_cli.geometry import ClearanceFn

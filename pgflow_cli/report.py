@@ -16,7 +16,8 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
-from pgflow_cli.loop import GUIDED_STATES, STATE_NAMES, State, contacts
+from pgflow_cli.contacts import contacts
+from pgflow_cli.loop import GUIDED_STATES, STATE_NAMES, State
 from pgflow_cli.logs import FlightLog, LogError
 
 if TYPE_CHECKING:
@@ -63,7 +64,7 @@ def _onsets(flags: np.ndarray) -> np.ndarray:
 
 def flight_report(flight: FlightLog, meshes: Sequence) -> FlightReport:
     """Recompute the flight report from a log and its building ``meshes`` (anything with a ``mesh`` trimesh)."""
-    from pgflow_cli.sim import NearClearance
+    from pgflow_cli.geometry import NearClearance
 
     setup = flight.setup
     n = len(setup.names)

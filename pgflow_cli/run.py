@@ -25,7 +25,7 @@ from pgflow_cli.missions import MissionConfig, Missions, TargetTrack, targets_fr
 if TYPE_CHECKING:
     from pgflow_cli.geometry import ClearanceFn, NearClearance
     from pgflow_cli.logs import LogWriter
-    from pgflow_cli.scenario import Scenario
+    from pgflow_cli.scenario.models import Scenario
 
 
 @dataclass(frozen=True)

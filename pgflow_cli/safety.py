@@ -43,7 +43,7 @@ import numpy as np
 
 from pgflow_cli.contacts import inside_box
 from pgflow_cli.loop import LOOP_TIME_SLACK, Action, Event, SafetyResponse, State, TickView
-from pgflow_cli.scenario import WaypointTarget
+from pgflow_cli.scenario.models import WaypointTarget
 
 if TYPE_CHECKING:
     from pgflow_cli.geometry import ClearanceFn

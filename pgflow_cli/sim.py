@@ -25,7 +25,7 @@ from pgflow_cli.dynamics import TelloDynamics
 from pgflow_cli.loop import LOOP_TIME_SLACK, GuidanceLaw, LoopResult, Poses, State, WallClock
 from pgflow_cli.missions import MissionConfig
 from pgflow_cli.run import open_log, prepare, scenario_loop
-from pgflow_cli.scenario import Scenario, SimConfig
+from pgflow_cli.scenario.models import Scenario, SimConfig
 
 log = logging.getLogger(__name__)
 
@@ -175,12 +175,3 @@ def run_sim(scenario: Scenario, meshes: Sequence | None = None, *, duration_s: f
         result = loop.run(duration_s)
     log.info("sim %s: %d ticks, %s, log in %s", scenario.name, result.ticks, result.reason, recorder.folder)
     return SimRun(recorder.folder, result)
-
-
-def __getattr__(name: str):
-    # replay.py still imports NearClearance from here: this goes once it names pgflow_cli.geometry
-    if name == "NearClearance":
-        from pgflow_cli.geometry import NearClearance
-
-        return NearClearance
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -12,7 +12,7 @@ from djitellopy.tello import Tello
 
 from pgflow_cli.fake_tello import FakeTello, FakeTelloFaults, FakeTelloParams, tello_state_string
 from pgflow_cli.scenario import SimConfig
-from pgflow_cli.sim import TelloDynamics
+from pgflow_cli.dynamics import TelloDynamics
 
 FAST = FakeTelloParams(takeoff_s=0.3, land_speed_mps=3.0)
 QUICK = TelloDynamics(tau_s=0.1, max_speed_mps=1.0, max_accel_mps2=10.0)   # settles in 0.6 s

@@ -10,7 +10,8 @@ from typer.testing import CliRunner
 from pgflow_cli.cli import app
 from pgflow_cli.geometry import box
 from pgflow_cli.logs import MeshRecord, read_events, read_log, read_meshes, start_log
-from pgflow_cli.loop import MissionConfig, State, TickRecord
+from pgflow_cli.loop import State, TickRecord
+from pgflow_cli.missions import MissionConfig
 from pgflow_cli.plots import ANIMATION_FPS, animate_flight, plot_flight
 from pgflow_cli.report import flight_report, stored_scenario
 from pgflow_cli.scenario import Scenario

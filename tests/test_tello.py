@@ -11,7 +11,7 @@ import pytest
 from pgflow_cli.fake_tello import FakeTello, FakeTelloFaults, FakeTelloParams
 from pgflow_cli.rc import body_velocity, enu_velocity, enu_velocity_to_rc
 from pgflow_cli.scenario import Drone, TelloLink
-from pgflow_cli.sim import TelloDynamics
+from pgflow_cli.dynamics import TelloDynamics
 from pgflow_cli.tello import FleetTiming, TelloError, TelloFleet, TelloRefused, TelloUnreachable
 
 FAST = FakeTelloParams(takeoff_s=0.3, land_speed_mps=3.0)
