@@ -3,8 +3,7 @@
 :func:`contacts` flags drone-drone and drone-building collisions, ground
 contacts and arena breaches of positions (..., N, 3); :class:`ContactMonitor`
 is the loop's safety monitor that records them as events when they begin,
-skipping the ticks that surely have none; :func:`inside_box` is the one
-point-in-box test (arena, geofence).  All positions are ENU metres.
+skipping the ticks that surely have none.  All positions are ENU metres.
 """
 
 from __future__ import annotations
@@ -14,6 +13,7 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
+from pgflow_cli.geometry.clearance import inside_box
 from pgflow_cli.loop import Event, SafetyResponse, State, TickView
 
 if TYPE_CHECKING:
@@ -76,15 +76,6 @@ def contacts(positions: np.ndarray, radii: np.ndarray, bounds: np.ndarray,
         ground &= airborne
     outside = np.logical_or.reduce(low | (positions > bounds[1]), axis=-1)   # np.any, without its overhead
     return Contacts(separation, gap, pair, building, ground, outside)
-
-
-def inside_box(points: np.ndarray, box: np.ndarray) -> np.ndarray:
-    """(..., 3) points -> (...,) True where inside ``box`` (2, 3) (its low and high corner), faces included.
-
-    NaN (a lost pose) is outside.
-    """
-    points = np.asarray(points, dtype=float)
-    return np.logical_and.reduce((points >= box[0]) & (points <= box[1]), axis=-1)   # np.all, without its overhead
 
 
 class ContactMonitor:

@@ -39,6 +39,7 @@ import numpy as np
 
 from pgflow_cli.loop import Event, GuidanceLaw, LoopResult, Poses, State, TickRecord, WallClock
 from pgflow_cli.missions import MissionConfig
+from pgflow_cli.natnet import describe_stream
 from pgflow_cli.run import open_log, prepare, scenario_loop
 from pgflow_cli.safety import (EmergencyStop, FlightInterrupts, Geofence, LandSwitch, MocapWatchdog, PreflightRefused,
                                ProximityAlarm, Refusal, TickClearance, check_batteries, check_mocap)
@@ -243,7 +244,7 @@ def preflight(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet")
 
     cfg = scenario.fly
     mocap = scenario.arena.mocap
-    where = f"{mocap.server}:{mocap.command_port} ({'multicast ' + mocap.group if mocap.multicast else 'unicast'})"
+    where = f"{mocap.server}:{mocap.command_port} ({describe_stream(mocap.multicast, mocap.group)})"
     names = tuple(d.name for d in scenario.drones)
     bodies = tuple(int(d.rigid_body) for d in scenario.drones)
     info = client.wait_for_server_info(cfg.mocap_timeout_s)

@@ -3,7 +3,7 @@
 Everything here works from a log folder alone (see :mod:`pgflow_cli.logs`):
 the report is recomputed from ``log.csv`` with the building meshes stored
 beside it, with the same contact rules the loop applied while flying
-(:func:`pgflow_cli.loop.contacts`), so ``pgflow sim`` and ``pgflow replay``
+(:func:`pgflow_cli.contacts.contacts`), so ``pgflow sim`` and ``pgflow replay``
 print the same report for the same run.  Pure numpy: the figures of a flight
 are in :mod:`pgflow_cli.plots`.
 """

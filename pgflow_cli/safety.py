@@ -41,8 +41,9 @@ from typing import TYPE_CHECKING, Callable, Protocol, Sequence
 
 import numpy as np
 
-from pgflow_cli.contacts import inside_box
+from pgflow_cli.geometry.clearance import inside_box
 from pgflow_cli.loop import LOOP_TIME_SLACK, Action, Event, SafetyResponse, State, TickView
+from pgflow_cli.scenario.load import format_point
 from pgflow_cli.scenario.models import WaypointTarget
 
 if TYPE_CHECKING:
@@ -84,10 +85,6 @@ class PreflightRefused(Exception):
         return tuple(dict.fromkeys(r.drone for r in self.refusals if r.drone is not None))
 
 
-def _xyz(point: Sequence[float]) -> str:
-    return "(" + ", ".join(f"{v:g}" for v in point) + ")"
-
-
 # ------------------------------------------------------------------ geofence
 
 def geofence_box(bounds: np.ndarray, margin_m: float) -> np.ndarray:
@@ -111,7 +108,7 @@ def check_plan(scenario) -> list[Refusal]:
         refusals.append(Refusal(None, "arena.mocap is missing: fly needs the motion-capture server's address"))
     box = geofence_box(np.array(scenario.arena.bounds), scenario.fly.geofence_margin_m)
     fence = (f"the geofence (arena bounds shrunk by fly.geofence_margin_m = {scenario.fly.geofence_margin_m:g} m: "
-             f"{_xyz(box[0, :2])} to {_xyz(box[1])} m)")
+             f"{format_point(box[0, :2])} to {format_point(box[1])} m)")
     for drone in scenario.drones:
         if drone.tello is None:
             refusals.append(Refusal(drone.name, "has no tello: {ip: ...} block"))
@@ -120,12 +117,12 @@ def check_plan(scenario) -> list[Refusal]:
         points = [("start", drone.start)] + [(f"goal {k + 1}", g) for k, g in enumerate(drone.goals or ())]
         for what, point in points:
             if not inside_box(np.array(point), box):
-                refusals.append(Refusal(drone.name, f"{what} {_xyz(point)} is outside {fence}"))
+                refusals.append(Refusal(drone.name, f"{what} {format_point(point)} is outside {fence}"))
     for target in scenario.targets:
         points = target.points if isinstance(target, WaypointTarget) else (target.start,)
         for point in points:
             if not inside_box(np.array(point), box):
-                refusals.append(Refusal(None, f"target {target.name}: {_xyz(point)} is outside {fence}"))
+                refusals.append(Refusal(None, f"target {target.name}: {format_point(point)} is outside {fence}"))
     return refusals
 
 
@@ -157,8 +154,8 @@ def check_mocap(names: Sequence[str], rigid_bodies: Sequence[int], starts: np.nd
             refusals.append(Refusal(name, f"rigid body {body} streams at {rates_hz[i]:.0f} Hz, "
                                           f"below fly.min_mocap_rate_hz = {min_rate_hz:g} Hz"))
         elif not offset[i] <= start_tolerance_m:
-            refusals.append(Refusal(name, f"is at {_xyz(np.round(positions[i], 2))} m, {offset[i]:.2f} m "
-                                          f"(horizontally) from its start {_xyz(starts[i])}: place it within "
+            refusals.append(Refusal(name, f"is at {format_point(np.round(positions[i], 2))} m, {offset[i]:.2f} m "
+                                          f"(horizontally) from its start {format_point(starts[i])}: place it within "
                                           f"fly.start_tolerance_m = {start_tolerance_m:g} m"))
     return refusals
 

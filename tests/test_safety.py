@@ -12,7 +12,7 @@ import threading
 import numpy as np
 import pytest
 
-from pgflow_cli.contacts import inside_box
+from pgflow_cli.geometry import inside_box
 from pgflow_cli.fly import MocapPoses, sample_bodies
 from pgflow_cli.loop import Action, Loop, Poses, State, TickView
 from pgflow_cli.missions import MissionConfig, Missions

@@ -9,7 +9,7 @@ import typer
 
 from pgflow_cli.cli.errors import EXIT_FLIGHT_FAILED, EXIT_OK, exit_on, fail, reason
 from pgflow_cli.cli.render import (fly_loop_summary, mocap_rows, mocap_table, plan_table, preflight_summary,
-                                   progress_bar, report_tables, xyz)
+                                   progress_bar, report_tables)
 
 #: The NatNet versions `pgflow arena` can stream, by their --natnet spelling.
 NATNET_VERSIONS = {"3.0": (3, 0), "4.1": (4, 1)}
@@ -53,7 +53,7 @@ def fly(
     from pgflow_cli.fly import preflight, run_fly
     from pgflow_cli.guidance import Guidance
     from pgflow_cli.logs import LogError, read_log, read_meshes
-    from pgflow_cli.natnet import NatNetClient
+    from pgflow_cli.natnet import NatNetClient, describe_stream
     from pgflow_cli.report import flight_report
     from pgflow_cli.safety import PreflightRefused, check_plan
     from pgflow_cli.tello import TelloError, TelloFleet
@@ -72,7 +72,7 @@ def fly(
     errors = Console(stderr=True)
     mocap = plan.arena.mocap
     with exit_on(OSError, f"{scenario}: arena.mocap: cannot listen on {mocap.local} "
-                          f"({'multicast ' + mocap.group if mocap.multicast else 'unicast'}): "):
+                          f"({describe_stream(mocap.multicast, mocap.group)}): "):
         client = NatNetClient.from_mocap(mocap)
     fleet = None
     try:
@@ -170,7 +170,7 @@ def mocap(
     from rich.console import Console
     from rich.live import Live
 
-    from pgflow_cli.natnet import NatNetClient
+    from pgflow_cli.natnet import NatNetClient, describe_stream
     from pgflow_cli.scenario import Mocap
 
     settings: dict = {}
@@ -187,7 +187,7 @@ def mocap(
         fail("mocap: give --server IP, or a SCENARIO with an arena.mocap block")
     with exit_on(ValidationError, "mocap: ", describe=_option_problem):
         link = Mocap(**settings)
-    where = f"{link.server}:{link.command_port} ({'multicast ' + link.group if link.multicast else 'unicast'})"
+    where = f"{link.server}:{link.command_port} ({describe_stream(link.multicast, link.group)})"
     with exit_on(OSError, f"mocap: cannot listen on {link.local} for {where}: "):
         client = NatNetClient.from_mocap(link)
     screen = Console(stderr=as_json)
@@ -254,6 +254,9 @@ def arena(
     import time
 
     from pgflow_cli.arena import ArenaError, ArenaFaults, VirtualArena, parse_mocap_drop, parse_push
+    from pgflow_cli.fake_tello import TELLO_COMMAND_PORT
+    from pgflow_cli.natnet import describe_stream
+    from pgflow_cli.scenario.load import format_point
 
     plan = _load_scene(scenario).scenario
     if natnet not in NATNET_VERSIONS:
@@ -268,13 +271,13 @@ def arena(
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     mocap = plan.arena.mocap
     with virtual:
-        stream = f"multicast {mocap.group}:{mocap.data_port}" if mocap.multicast else "unicast"
+        stream = describe_stream(mocap.multicast, mocap.group, mocap.data_port)
         typer.echo(f"virtual arena {plan.name}: Motive-like NatNet {natnet} server on "
                    f"{mocap.server}:{mocap.command_port} ({stream}, {rate:g} Hz, up axis {mocap.up_axis})")
         for drone in plan.drones:
             position, _ = virtual.fakes[drone.name].pose()
-            typer.echo(f"  {drone.name}: fake Tello {drone.tello.ip}:8889, rigid body {drone.rigid_body}, "
-                       f"landed at {xyz(position)}")
+            typer.echo(f"  {drone.name}: fake Tello {drone.tello.ip}:{TELLO_COMMAND_PORT}, rigid body {drone.rigid_body}, "
+                       f"landed at {format_point(position)}")
         typer.echo(f"fly them from another terminal:  pgflow fly {scenario} --yes")
         typer.echo("Ctrl-C stops the arena." if duration is None else f"the arena stops after {duration:g} s.")
         modes = virtual.modes()

@@ -12,11 +12,6 @@ from __future__ import annotations
 BENCH_WIDTH = 100
 
 
-def xyz(point) -> str:
-    """A point as ``(x, y, z)`` with the shortest exact-looking numbers."""
-    return "(" + ", ".join(f"{value:g}" for value in point) + ")"
-
-
 def progress_bar(verb: str, console):
     """The bar of a flight in progress on ``console`` (stderr), shown only on a terminal."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -30,6 +25,8 @@ def progress_bar(verb: str, console):
 
 def scene_summary(scenario) -> str:
     """The headline of ``pgflow check``: name, arena, rate, speed, panel size, ground."""
+    from pgflow_cli.scenario.load import format_point as xyz
+
     arena, guidance = scenario.arena, scenario.guidance
     return (f"[bold]{scenario.name}[/]  arena {xyz(arena.bounds[0])} to {xyz(arena.bounds[1])} m, "
             f"{guidance.rate_hz:g} Hz, {guidance.speed:g} m/s, panel size {guidance.panel_size:g} m, "
@@ -38,6 +35,8 @@ def scene_summary(scenario) -> str:
 
 def scene_tables(scene) -> list:
     """Rich tables of a checked scene: buildings (meshes), drones, targets."""
+    from pgflow_cli.scenario.load import format_point as xyz
+
     from rich.box import SIMPLE_HEAD
     from rich.table import Table
 
@@ -155,6 +154,8 @@ def resimulation(result) -> str:
 
 def plan_table(scenario, pre):
     """The flight plan shown before take-off: what pre-flight measured, per drone."""
+    from pgflow_cli.scenario.load import format_point as xyz
+
     import math
 
     from rich.table import Table
@@ -212,6 +213,8 @@ def mocap_table(rows: list[dict], drones: dict, title: str):
 
     from rich.table import Table
 
+    from pgflow_cli.natnet.frames import yaw_from_quaternion
+
     table = Table(title=title, title_justify="left")
     for column, justify in (("id", "right"), ("name", "left"), ("drone", "left"), ("x m", "right"), ("y m", "right"),
                             ("z m", "right"), ("yaw °", "right"), ("tracked", "center"), ("rate Hz", "right"),
@@ -222,8 +225,7 @@ def mocap_table(rows: list[dict], drones: dict, title: str):
         xyz_m = [f"{v:.3f}" for v in p] if p else ["-"] * 3
         yaw = "-"
         if q:
-            x, y, z, w = q
-            yaw = f"{math.degrees(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))):.1f}"
+            yaw = f"{math.degrees(float(yaw_from_quaternion(q))):.1f}"
         table.add_row(str(row["id"]), row["name"], drones.get(row["id"], "-"), *xyz_m, yaw,
                       "yes" if row["tracked"] else "[red]no[/]", f"{row['rate_hz']:.0f}", str(row["frames"]))
     return table

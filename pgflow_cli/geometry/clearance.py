@@ -49,9 +49,12 @@ def signed_box_distance(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
 
 
 def inside_box(points: np.ndarray, box: np.ndarray) -> np.ndarray:
-    """(..., 3) points -> (...,) True where inside ``box`` (2, 3), faces included; NaN is outside."""
+    """(..., 3) points -> (...,) True where inside ``box`` (2, 3) (its low and high corner), faces included.
+
+    NaN (a lost pose) is outside. The one point-in-box test: arena, geofence, pre-flight.
+    """
     points = np.asarray(points, dtype=float)
-    return np.all((points >= box[0]) & (points <= box[1]), axis=-1)
+    return np.logical_and.reduce((points >= box[0]) & (points <= box[1]), axis=-1)   # np.all, without its overhead
 
 
 # ------------------------------------------------------------------ hull bounds
@@ -129,7 +132,6 @@ class ClearanceField:
         triangles = np.concatenate([m.triangles for m in meshes])
         self._origin = triangles.reshape(-1, 3).mean(axis=0)
         tri = triangles - self._origin
-        n = len(tri)
         corners = tri.transpose(1, 0, 2)  # (3, n, 3): corner k of every triangle
         edge = np.roll(corners, -1, axis=0) - corners  # edge k runs from corner k to corner k + 1
         raw_normal = np.cross(edge[0], -edge[2])

@@ -20,7 +20,7 @@ from .udp import (DECODE_ERROR_LOG_EVERY, JOIN_TIMEOUT_S, MAX_DATAGRAM, POLL_S, 
                   udp_socket)
 
 if TYPE_CHECKING:
-    from numpy.typing import ArrayLike
+    from numpy.typing import ArrayLike  # noqa: F401 (named in PoseSample's string annotations)
 
     from pgflow_cli.scenario.models import Mocap
 

@@ -16,7 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterable
 
-from pgflow_cli.scenario.load import Loc, Problem, ScenarioWarning, Source, did_you_mean, key_path, show
+from pgflow_cli.scenario.load import (Loc, Problem, ScenarioWarning, Source, did_you_mean, format_point, key_path,
+                                      show)
 from pgflow_cli.scenario.models import MeshFile, Point, Scenario, WaypointTarget, standoff
 
 if TYPE_CHECKING:
@@ -78,10 +79,6 @@ def _build_meshes(source: Source, scenario: Scenario) -> tuple[tuple[BuildingMes
 
 # --------------------------------------------------------- cross-field checks
 
-def _point(point: Iterable[float]) -> str:
-    return "(" + ", ".join(f"{value:g}" for value in point) + ")"
-
-
 def _located_points(scenario: Scenario) -> list[tuple[Loc, Point, float]]:
     """Every point a drone must reach or start from: (loc, point, radius of the drone(s) there)."""
     default_radius = max(drone.radius for drone in scenario.drones)
@@ -140,12 +137,12 @@ def _reference_problems(scenario: Scenario) -> list[Problem]:
     low, high = scenario.arena.bounds
     for loc, point, _ in _located_points(scenario):
         if any(p < lo or p > hi for p, lo, hi in zip(point, low, high)):
-            problems.append((loc, f"{_point(point)} is outside the arena bounds {_point(low)} to {_point(high)}"))
+            problems.append((loc, f"{format_point(point)} is outside the arena bounds {format_point(low)} to {format_point(high)}"))
     for (_, a), (j, b) in itertools.combinations(enumerate(drones), 2):
         gap = math.dist(a.start, b.start)
         if gap < a.radius + b.radius:
-            problems.append((("drones", j, "start"), f"{_point(b.start)} overlaps drone {a.name!r} at "
-                             f"{_point(a.start)}: {gap:.2f} m apart, radii sum to {a.radius + b.radius:g} m"))
+            problems.append((("drones", j, "start"), f"{format_point(b.start)} overlaps drone {a.name!r} at "
+                             f"{format_point(a.start)}: {gap:.2f} m apart, radii sum to {a.radius + b.radius:g} m"))
     for i, building in enumerate(scenario.buildings):
         if isinstance(building, MeshFile):
             file = scenario.base_dir / building.file
@@ -193,9 +190,9 @@ def _clearance_problems(scenario: Scenario, meshes: tuple[BuildingMesh, ...]) ->
         loc, point, radius = located[i]
         nearest = _nearest(point, meshes)
         if gaps[i] < 0:
-            problems.append((loc, f"{_point(point)} is inside building {_label(nearest)}"))
+            problems.append((loc, f"{format_point(point)} is inside building {_label(nearest)}"))
         else:
-            problems.append((loc, f"{_point(point)} is {gaps[i]:.2f} m from building {_label(nearest)}; "
+            problems.append((loc, f"{format_point(point)} is {gaps[i]:.2f} m from building {_label(nearest)}; "
                                   f"it must be more than the drone radius {radius:g} m clear"))
     return problems
 
@@ -239,7 +236,7 @@ def _risks(scenario: Scenario, meshes: tuple[BuildingMesh, ...], grown: tuple[Bu
     for loc, point, radius in _located_points(scenario):
         margin = np.minimum(np.asarray(point) - low, high - np.asarray(point))
         if np.any(margin < radius):
-            risks.append((loc, f"{_point(point)} is within the drone radius ({radius:g} m) of the arena boundary"))
+            risks.append((loc, f"{format_point(point)} is within the drone radius ({radius:g} m) of the arena boundary"))
     if meshes:
         from pgflow_cli.geometry import clearance
 
@@ -249,7 +246,7 @@ def _risks(scenario: Scenario, meshes: tuple[BuildingMesh, ...], grown: tuple[Bu
             gaps = clearance(np.array([goal for _, goal, _ in goals], dtype=float), [mesh.mesh for mesh in meshes])
             for (loc, goal, radius), gap in zip(goals, gaps):
                 if gap - radius < guidance.arrival_radius:
-                    risks.append((loc, f"{_point(goal)} is {gap:.2f} m from building {_label(_nearest(goal, meshes))}: "
+                    risks.append((loc, f"{format_point(goal)} is {gap:.2f} m from building {_label(_nearest(goal, meshes))}: "
                                        f"closer than the drone radius plus arrival_radius "
                                        f"({radius + guidance.arrival_radius:g} m)"))
     speeds = {target.name: target.speed for target in scenario.targets}

@@ -269,6 +269,11 @@ def _unknown_key(key: Any, fields: list[str]) -> str:
     return f"unknown key {key!r}{hint}" if hint else f"unknown key {key!r}; expected one of: {', '.join(fields)}"
 
 
+def format_point(point: Iterable[float]) -> str:
+    """A point as ``(x, y, z)`` with the shortest exact-looking numbers, as every message writes one."""
+    return "(" + ", ".join(f"{value:g}" for value in point) + ")"
+
+
 def show(value: Any) -> str:
     """A short YAML-like rendering of a value for messages."""
     if value is None:
