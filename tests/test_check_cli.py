@@ -359,6 +359,61 @@ def test_schema_validates_the_shipped_scenarios_and_rejects_bad_ones():
     assert paths == ["buildings/0", "guidance/rate_hz"]
 
 
+NUMBERS = """\
+name: numbers
+arena: {{bounds: [[-4.5, -4.5, 0], [4.5, 4.5, 4]]}}
+guidance: {{panel_size: 0.5, speed: {speed}, ground: {ground}}}
+buildings:
+  - {{name: hex, shape: prism, sides: {sides}, radius: 0.5, height: 1, center: [0, {y}, 0], yaw_deg: {yaw}}}
+drones:
+  - {{name: red, start: [-3, 0, 1], goals: [[3, 0, 1]]}}
+"""
+NUMBERS_OK = {"speed": "0.5", "ground": "true", "sides": "6", "y": "0", "yaw": "0"}
+NUMBERS_LINE = {"speed": 3, "ground": 3, "sides": 5, "y": 5, "yaw": 5}
+
+
+@pytest.mark.parametrize("key, value, valid", [
+    ("yaw", "1e308", False), ("yaw", "1e3", False), ("yaw", '"1e3"', False), ("yaw", ".inf", False),
+    ("yaw", "-.inf", False), ("yaw", ".nan", False), ("yaw", "720", False), ("yaw", "-360.5", False),
+    ("yaw", "-360", True), ("yaw", "360", True), ("yaw", "1e2", True), ("yaw", "2.5e1", True), ("yaw", "45", True),
+    ("yaw", "true", False), ("yaw", '"45"', False),
+    ("speed", "5e-1", True), ("speed", ".inf", False), ("speed", '"0.5"', False), ("speed", "1e400", False),
+    ("y", ".nan", False), ("y", "-1e1", True), ("y", "1.5e0", True),
+    ("sides", "6.0", True), ("sides", "6.5", False), ("sides", '"6"', False), ("sides", "true", False),
+    ("ground", '"true"', False), ("ground", "1", False), ("ground", "false", True),
+])
+def test_the_loader_and_the_json_schema_agree(tmp_path, key, value, valid):
+    """What the loader accepts is what `pgflow schema` accepts, for the file as YAML 1.2 reads it (as editors do)."""
+    from jsonschema import Draft202012Validator
+
+    from pgflow_cli.scenario import ScenarioError, load_scenario
+    from pgflow_cli.scenario.load import yaml_loader
+
+    text = NUMBERS.format(**{**NUMBERS_OK, key: value})
+    path = tmp_path / "numbers.yaml"
+    path.write_text(text)
+    try:
+        load_scenario(path)
+        loader_error = None
+    except ScenarioError as error:
+        loader_error = str(error)
+    schema_errors = [error.message for error in Draft202012Validator(_schema()).iter_errors(
+        yaml.load(text, Loader=yaml_loader()))]
+    assert (loader_error is None, not schema_errors) == (valid, valid), (loader_error, schema_errors)
+    if not valid:
+        assert loader_error.startswith(f"{path}:{NUMBERS_LINE[key]}: "), loader_error
+
+
+@pytest.mark.parametrize("value, problem", [
+    ("1e308", "must be <= 360, got 1e+308"), ('"1e3"', "expected a number, got '1e3' (drop the quotes)"),
+    (".nan", "expected a finite number, got nan"),
+])
+def test_yaw_errors_say_what_is_wrong(tmp_path, value, problem):
+    path = tmp_path / "yaw.yaml"
+    path.write_text(NUMBERS.format(**{**NUMBERS_OK, "yaw": value}))
+    assert _error_line(_check(path)) == f"{path}:5: buildings[0].yaw_deg: {problem}"
+
+
 def test_check_counts_the_panels_guidance_solves_at_the_flow_panel_size(tmp_path):
     from pgflow_cli.guidance import Guidance
     from pgflow_cli.scenario import load_scenario

@@ -10,6 +10,8 @@ turns pydantic's errors into such messages (unknown keys get a did-you-mean).
 from __future__ import annotations
 
 import difflib
+import functools
+import re
 import types
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,6 +68,23 @@ def key_path(parts: Iterable[str | int]) -> str:
     return text.lstrip(".")
 
 
+YAML12_EXPONENT_FLOAT = re.compile(r"^[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)[eE][-+]?[0-9]+$")
+"""Floats with an exponent as YAML 1.2 (and so editors) read them, ``1e3`` and ``2.5e-3``; PyYAML's
+YAML 1.1 reads them as text unless they have a dot and a signed exponent (``1.0e+3``)."""
+
+
+@functools.cache
+def yaml_loader() -> type:
+    """The YAML loader of scenario files: PyYAML's safe loader, reading every :data:`YAML12_EXPONENT_FLOAT` as a number."""
+    import yaml
+
+    class ScenarioLoader(yaml.SafeLoader):
+        pass
+
+    ScenarioLoader.add_implicit_resolver("tag:yaml.org,2002:float", YAML12_EXPONENT_FLOAT, list("-+.0123456789"))
+    return ScenarioLoader
+
+
 class Source:
     """A scenario file's text as data plus its YAML node tree, to put line numbers on key paths."""
 
@@ -84,7 +103,7 @@ class Source:
             raise ScenarioError(f"{path}: cannot read: {exc.strerror or exc}", path=path) from None
         except UnicodeDecodeError as exc:
             raise ScenarioError(f"{path}: not UTF-8 text (byte {exc.start})", path=path) from None
-        loader = yaml.SafeLoader(text)
+        loader = yaml_loader()(text)
         try:
             root = loader.get_single_node()
             data = loader.construct_document(root) if root is not None else None
@@ -307,6 +326,14 @@ _EXPECTED = {
 }
 
 
+_NUMBER_TEXT = re.compile(r"[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][-+]?[0-9]+)?")
+
+
+def _is_number_text(value: Any) -> bool:
+    """True for a string that would be a number without its quotes: a quoted ``"1e3"`` in the file."""
+    return isinstance(value, str) and _NUMBER_TEXT.fullmatch(value.strip()) is not None
+
+
 def _pydantic_problem(error: dict) -> Problem:
     """One pydantic error as (loc, readable message)."""
     kind, loc = error["type"], tuple(error["loc"])
@@ -336,7 +363,8 @@ def _pydantic_problem(error: dict) -> Problem:
         name, word = _BOUND_WORDS[kind]
         return loc, f"must be {word} {show(ctx.get(name))}, got {show(got)}"
     if kind in _EXPECTED:
-        return loc, f"expected {_EXPECTED[kind]}, got {show(got)}"
+        unquote = " (drop the quotes)" if kind in ("float_type", "int_type") and _is_number_text(got) else ""
+        return loc, f"expected {_EXPECTED[kind]}, got {show(got)}{unquote}"
     if kind == "string_type":
         quote = " (quote it)" if isinstance(got, (int, float)) else ""
         return loc, f"expected a text string, got {show(got)}{quote}"

@@ -14,12 +14,28 @@ import math
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+from pydantic import (AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, Strict, ValidationInfo,
+                      field_validator, model_validator)
 from pydantic.json_schema import SkipJsonSchema
+from pydantic_core import PydanticCustomError
 
 
-Point = tuple[float, float, float]
-PositiveFloat = Annotated[float, Field(gt=0)]
+# Numbers and flags are what YAML writes as such: pydantic alone would take a quoted "1e3" or a
+# true for a number and "yes" for a flag, which the JSON Schema (and so an editor) refuses.
+def _whole(value: Any) -> Any:
+    """An integer, or a float without a fraction as the JSON Schema's integer allows (6.0); not text or a flag."""
+    if isinstance(value, (str, bool)):
+        raise PydanticCustomError("int_type", "Input should be a valid integer")
+    return value
+
+
+Number = Annotated[float, Strict()]  # strict: an int or a float, never text or a flag
+Whole = Annotated[int, BeforeValidator(_whole)]  # bounds go before its validator (see rigid_body) or the schema loses them
+Flag = Annotated[bool, Strict()]
+Point = tuple[Number, Number, Number]
+PositiveFloat = Annotated[Number, Field(gt=0)]
+ANGLE_LIMIT_DEG = 360.0
+Angle = Annotated[Number, Field(ge=-ANGLE_LIMIT_DEG, le=ANGLE_LIMIT_DEG)]
 
 
 def _ipv4(address: str) -> str:
@@ -60,10 +76,10 @@ class Mocap(_Model):
 
     server: IPv4 = Field(description="Motive (NatNet server) IPv4 address")
     local: IPv4 = Field("0.0.0.0", description="this computer's address on the mocap network")
-    multicast: bool = Field(True, description="receive frames by multicast (Motive's default) instead of unicast")
+    multicast: Flag = Field(True, description="receive frames by multicast (Motive's default) instead of unicast")
     group: MulticastIPv4 = Field("239.255.42.99", description="NatNet multicast group")
-    command_port: int = Field(1510, ge=1, le=65535, description="NatNet command port")
-    data_port: int = Field(1511, ge=1, le=65535, description="NatNet data port")
+    command_port: Whole = Field(1510, ge=1, le=65535, description="NatNet command port")
+    data_port: Whole = Field(1511, ge=1, le=65535, description="NatNet data port")
     up_axis: Literal["y", "z"] = Field("y", description="Motive's up axis: y maps (x, y, z) to ENU (x, -z, y)")
 
 
@@ -88,7 +104,7 @@ class Arena(_Model):
 class GuidanceConfig(_Model):
     """Parameters of the PGFlow guidance law and its loop."""
 
-    rate_hz: float = Field(40.0, ge=1, le=200, description="guidance loop rate")
+    rate_hz: Number = Field(40.0, ge=1, le=200, description="guidance loop rate")
     speed: PositiveFloat = Field(0.5, description="commanded cruise speed, m/s")
     arrival_radius: PositiveFloat = Field(0.15, description="a goal is reached within this distance, m")
     braking_distance: PositiveFloat = Field(0.5, description="speed ramps down linearly inside this distance of the goal, m")
@@ -98,20 +114,20 @@ class GuidanceConfig(_Model):
                           "Grown walls are thicker by twice the standoff, so they allow coarser panels, and the solve per "
                           "step costs the square of their count")
     freestream: Point = Field((0.0, 0.0, 0.0), description="uniform onset flow, m/s")
-    ground: bool = Field(True, description="treat z = 0 as a wall (method of images)")
+    ground: Flag = Field(True, description="treat z = 0 as a wall (method of images)")
     target_strength: PositiveFloat = Field(1.0, description="scale of the goal sink strength d^3 (paper Eq. 7)")
     vehicle_strength: PositiveFloat = Field(1.0, description="scale of the other-vehicle source strength 1/d^3 (paper Eq. 8)")
     stall_ratio: PositiveFloat = Field(0.3, description="the flow at a drone is stalling (a stagnation point: a wall face, a drone head-on) "
                                                         "below this fraction of its goal's own attraction; a sideways tie-break then blends in")
-    stall_angle_deg: float = Field(20.0, gt=0, le=90, description="a flow within this angle of straight away from the goal also counts as stalling, degrees")
+    stall_angle_deg: Number = Field(20.0, gt=0, le=90, description="a flow within this angle of straight away from the goal also counts as stalling, degrees")
     tiebreak_gain: PositiveFloat = Field(0.5, description="strength of the sideways tie-break onset (a uniform flow to the left of the goal "
                                                           "direction, so nothing enters a building) as a fraction of the goal's attraction")
     ground_clearance: PositiveFloat = Field(0.1, description="below this height the descent command shrinks linearly to zero at z = 0, m")
-    standoff_margin: float = Field(0.1, ge=0, description="guidance steers around the buildings grown by the largest drone radius "
+    standoff_margin: Number = Field(0.1, ge=0, description="guidance steers around the buildings grown by the largest drone radius "
                                                          "plus this margin, m (potential-flow paths graze the body they avoid)")
     guard_distance: PositiveFloat = Field(0.05, description="within this distance of a guidance body (or inside it) the command's "
                                                             "component into the body is removed, and inside it a push out is added, m")
-    mirror_goals: bool = Field(False, description="with the ground on, mirror the goal sinks too, so no flow at all crosses z = 0; "
+    mirror_goals: Flag = Field(False, description="with the ground on, mirror the goal sinks too, so no flow at all crosses z = 0; "
                                                   "off, the ground only pushes flow up, and long low flights stay level instead of bowing down")
     solver: Literal["auto", "exact", "coupled", "scale"] = Field(
         "auto", description="how each step solves the buildings' response: exact (float64, the exact panel kernel everywhere), "
@@ -119,14 +135,14 @@ class GuidanceConfig(_Model):
                             "within 0.01 degree of exact), scale (buildings closer than cluster_gap solved together, each cluster alone, "
                             "each drone coupled to the clusters within scale_radius: for large scenes), "
                             "auto (exact up to exact_panels panels, scale above scale_panels, coupled between)")
-    exact_panels: int = Field(500, ge=0, description="solver auto: the exact path up to this many panels")
-    scale_panels: int = Field(6000, ge=1, description="solver auto: the scale mode above this many panels")
+    exact_panels: Whole = Field(500, ge=0, description="solver auto: the exact path up to this many panels")
+    scale_panels: Whole = Field(6000, ge=1, description="solver auto: the scale mode above this many panels")
     cluster_gap: PositiveFloat = Field(1.0, description="scale mode: buildings whose bounding boxes are closer than this are solved together, m")
     scale_radius: PositiveFloat = Field(3.0, description="scale mode: a drone is coupled to the clusters whose bounding boxes are within this distance "
                                                          "of it (farther ones answer its goal as dipoles), m")
     goal_radius: PositiveFloat = Field(4.5, description="scale mode: a drone is also coupled to the clusters within this distance of its goal "
                                                         "(they answer the goal's strong sink), m")
-    blas_threads: int | None = Field(1, ge=1, description="BLAS threads during a guidance step (its matrix products are small: more threads "
+    blas_threads: Annotated[int, Field(ge=1), BeforeValidator(_whole)] | None = Field(1, description="BLAS threads during a guidance step (its matrix products are small: more threads "
                                                           "synchronise more than they gain); null leaves BLAS as configured")
 
     @model_validator(mode="after")
@@ -142,7 +158,7 @@ class GuidanceConfig(_Model):
 class _Building(_Model):
     name: Name = Field(description="unique building name")
     center: Point = Field(description="base centre on the ground (a torus: its centre), m")
-    yaw_deg: float = Field(0.0, description="rotation about z, degrees counter-clockwise from east")
+    yaw_deg: Angle = Field(0.0, description="rotation about z, degrees counter-clockwise from east, -360 to 360")
 
 
 class Box(_Building):
@@ -156,7 +172,7 @@ class Prism(_Building):
     """A regular n-sided prism (e.g. the paper's hexagonal building)."""
 
     shape: Literal["prism"]
-    sides: int = Field(ge=3, le=64, description="number of sides")
+    sides: Whole = Field(ge=3, le=64, description="number of sides")
     radius: PositiveFloat = Field(description="circumradius, m")
     height: PositiveFloat = Field(description="height, m")
 
@@ -241,9 +257,9 @@ class TelloLink(_Model):
     # The SDK does not document rc -> m/s; 100 (rc 100 ~ 1 m/s) is a guess matching the
     # SDK's 100 cm/s ceiling for `go`/`speed` and ENAC's P-gain of 100 rc per m/s.
     rc_per_mps: PositiveFloat = Field(100.0, description="rc units per m/s of body-frame velocity (a guess; calibrate)")
-    velocity_gain: float = Field(0.0, ge=0, description="P-gain on (commanded - mocap) velocity, rc per m/s; 0 = off, ENAC used 100")
+    velocity_gain: Number = Field(0.0, ge=0, description="P-gain on (commanded - mocap) velocity, rc per m/s; 0 = off, ENAC used 100")
     command_timeout_s: PositiveFloat = Field(1.0, description="wait for one reply to a blocking command (each of its tries), s")
-    battery_floor_pct: int = Field(25, ge=0, le=100, description="pre-flight refuses a Tello below this battery, %")
+    battery_floor_pct: Whole = Field(25, ge=0, le=100, description="pre-flight refuses a Tello below this battery, %")
 
 
 class Drone(_Model):
@@ -255,7 +271,7 @@ class Drone(_Model):
     follow: str | None = Field(None, description="name of a target to follow instead of goals")
     radius: PositiveFloat = Field(0.15, description="collision radius, m (a Tello with guards)")
     tello: TelloLink | None = Field(None, description="the real drone, for fly")
-    rigid_body: int | None = Field(None, ge=0, description="Motive rigid-body id")
+    rigid_body: Annotated[int, Field(ge=0), BeforeValidator(_whole)] | None = Field(None, description="Motive rigid-body id")
 
 
 # ------------------------------------------------------------------------- targets
@@ -267,7 +283,7 @@ class WaypointTarget(_Model):
     kind: Literal["waypoints"]
     points: tuple[Point, ...] = Field(min_length=1, description="path corners, m")
     speed: PositiveFloat = Field(description="m/s along the path")
-    loop: bool = Field(False, description="go back to the first point after the last one")
+    loop: Flag = Field(False, description="go back to the first point after the last one")
 
 
 class RandomWalkTarget(_Model):
@@ -277,7 +293,7 @@ class RandomWalkTarget(_Model):
     kind: Literal["random_walk"]
     start: Point = Field(description="initial position, m")
     speed: PositiveFloat = Field(description="m/s")
-    seed: int = Field(0, description="random seed: the same seed gives the same walk")
+    seed: Whole = Field(0, description="random seed: the same seed gives the same walk")
     hold_s: PositiveFloat = Field(5.0, description="time between heading changes, s")
 
 
@@ -293,12 +309,12 @@ class SimConfig(_Model):
     max_speed_mps: PositiveFloat = Field(1.0, description="commands are clipped to this speed, m/s")
     max_accel_mps2: PositiveFloat = Field(2.0, description="acceleration limit of the simulated drone, m/s^2")
     land_speed_mps: PositiveFloat = Field(0.4, description="descent speed of the land manoeuvre, m/s")
-    noise_std_m: float = Field(0.0, ge=0, description="standard deviation of Gaussian noise on mocap positions, m")
-    mocap_latency_s: float = Field(0.0, ge=0, le=1, description="age of the mocap pose the loop sees, s")
-    substeps: int = Field(1, ge=1, le=100, description="physics steps per loop tick (the lag is integrated exactly over each)")
-    seed: int = Field(0, description="seed of the noise generator (pgflow sim --seed overrides it)")
+    noise_std_m: Number = Field(0.0, ge=0, description="standard deviation of Gaussian noise on mocap positions, m")
+    mocap_latency_s: Number = Field(0.0, ge=0, le=1, description="age of the mocap pose the loop sees, s")
+    substeps: Whole = Field(1, ge=1, le=100, description="physics steps per loop tick (the lag is integrated exactly over each)")
+    seed: Whole = Field(0, description="seed of the noise generator (pgflow sim --seed overrides it)")
     duration_s: PositiveFloat = Field(120.0, description="longest simulated flight (pgflow sim --duration overrides it), s")
-    target_margin_m: float = Field(0.5, ge=0, description="a random-walk target keeps this far from buildings and arena walls, m")
+    target_margin_m: Number = Field(0.5, ge=0, description="a random-walk target keeps this far from buildings and arena walls, m")
 
 
 class FlyConfig(_Model):
@@ -308,11 +324,11 @@ class FlyConfig(_Model):
     mocap_hold_age_s: PositiveFloat = Field(0.2, description="a drone whose mocap pose is older than this holds (rc 0), s")
     mocap_land_age_s: PositiveFloat = Field(1.0, description="... and older than this lands, s (more than mocap_hold_age_s)")
     lost_landing_s: PositiveFloat = Field(5.0, description="a drone sent to land without mocap counts as down this long after, s")
-    geofence_margin_m: float = Field(0.3, ge=0, description="the geofence is the arena bounds shrunk by this on every side, m")
-    building_margin_m: float = Field(0.0, ge=0, description="closer than radius + this to a building breaches the geofence, m")
-    breach_hold_s: float = Field(0.5, ge=0, description="a drone outside the geofence holds this long, then lands, s")
-    separation_alarm_m: float = Field(0.5, ge=0, description="an alarm is logged when two drones' centres come closer, m")
-    clearance_alarm_m: float = Field(0.1, ge=0, description="an alarm is logged within radius + this of a building, m")
+    geofence_margin_m: Number = Field(0.3, ge=0, description="the geofence is the arena bounds shrunk by this on every side, m")
+    building_margin_m: Number = Field(0.0, ge=0, description="closer than radius + this to a building breaches the geofence, m")
+    breach_hold_s: Number = Field(0.5, ge=0, description="a drone outside the geofence holds this long, then lands, s")
+    separation_alarm_m: Number = Field(0.5, ge=0, description="an alarm is logged when two drones' centres come closer, m")
+    clearance_alarm_m: Number = Field(0.1, ge=0, description="an alarm is logged within radius + this of a building, m")
     start_tolerance_m: PositiveFloat = Field(0.3, description="pre-flight: each rigid body this close (horizontally) to its start, m")
     min_mocap_rate_hz: PositiveFloat = Field(60.0, description="pre-flight: every rigid body streams at least this rate, Hz")
     preflight_mocap_s: PositiveFloat = Field(1.0, description="pre-flight: listen to the mocap this long before judging it, s")
@@ -355,6 +371,29 @@ def standoff(scenario: Scenario) -> float:
 JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"  # what pydantic emits
 
 
+LARGEST_FLOAT = 1.7976931348623157e308
+NON_FINITE = {
+    "description": "NaN or an infinity (YAML's .nan, .inf): only NaN is both >= 1 and <= 0, only an infinity is beyond "
+                   "the largest float. Every number refers to this in a 'not', as the loader refuses them too",
+    "anyOf": [{"minimum": 1, "maximum": 0}, {"exclusiveMinimum": LARGEST_FLOAT}, {"exclusiveMaximum": -LARGEST_FLOAT}],
+}
+
+
+def _refuse_non_finite(node: Any) -> None:
+    """Add ``not: NonFinite`` to every number schema under ``node`` (JSON has no NaN, YAML has)."""
+    if isinstance(node, dict):
+        if node.get("type") == "number":
+            node["not"] = {"$ref": "#/$defs/NonFinite"}
+        for value in node.values():
+            _refuse_non_finite(value)
+    elif isinstance(node, list):
+        for item in node:
+            _refuse_non_finite(item)
+
+
 def scenario_json_schema() -> dict[str, Any]:
     """The JSON Schema of a scenario file (for editors' YAML plugins), as a dict."""
-    return {"$schema": JSON_SCHEMA_DIALECT, **Scenario.model_json_schema()}
+    schema = Scenario.model_json_schema()
+    _refuse_non_finite(schema)
+    schema["$defs"]["NonFinite"] = NON_FINITE
+    return {"$schema": JSON_SCHEMA_DIALECT, **schema}
