@@ -263,6 +263,19 @@ def test_yaml_syntax_error_through_python_dash_m(tmp_path):
     assert out.stderr.startswith(f"{path}:6: invalid YAML: "), out.stderr
 
 
+@pytest.mark.parametrize("text, line, problem", [
+    ("name: tabs\narena:\n\tbounds: [[-4.5, -4.5, 0], [4.5, 4.5, 4]]\n", 3,
+     "tabs are not allowed in YAML indentation; use spaces"),
+    ("name: tabs\narena:\n  bounds: [[-4.5, -4.5, 0], [4.5, 4.5, 4]]\ndrones:\n  - name: red\n  \t start: [0, 0, 1]\n", 6,
+     "tabs are not allowed in YAML indentation; use spaces"),
+    ("name:\ttabs\n", 1, "a tab (column 6) cannot separate YAML values here; use spaces"),
+])
+def test_tabs_in_yaml_are_named_with_their_line(tmp_path, text, line, problem):
+    path = tmp_path / "tabs.yaml"
+    path.write_text(text)
+    assert _error_line(_check(path)) == f"{path}:{line}: invalid YAML: {problem}"
+
+
 def test_duplicate_yaml_key_names_both_lines(tmp_path):
     path = tmp_path / "twice.yaml"
     path.write_text(YAML_SYNTAX_ERROR.replace("start: [-3, 0, 1]]", "start: [-3, 0, 1]\n    start: [-2, 0, 1]"))

@@ -85,6 +85,15 @@ def yaml_loader() -> type:
     return ScenarioLoader
 
 
+def _tab_problem(text: str, mark: yaml.Mark) -> str:
+    """What a tab PyYAML cannot read means for the user, at ``mark`` (the tab)."""
+    lines = text.splitlines()
+    line = lines[mark.line] if mark.line < len(lines) else ""
+    if "\t" in line[:len(line) - len(line.lstrip(" \t"))]:
+        return "tabs are not allowed in YAML indentation; use spaces"
+    return f"a tab (column {mark.column + 1}) cannot separate YAML values here; use spaces"
+
+
 class Source:
     """A scenario file's text as data plus its YAML node tree, to put line numbers on key paths."""
 
@@ -111,7 +120,9 @@ class Source:
             mark = exc.problem_mark or exc.context_mark
             line = mark.line + 1 if mark is not None else None
             problem = (exc.problem or exc.context or "syntax error").removeprefix("but ")
-            if exc.context and exc.problem and exc.context_mark is not None:
+            if "'\\t'" in problem and exc.problem_mark is not None:
+                problem = _tab_problem(text, exc.problem_mark)
+            elif exc.context and exc.problem and exc.context_mark is not None:
                 problem += f" ({exc.context} started on line {exc.context_mark.line + 1})"
             raise ScenarioError(_located(path, line, "", f"invalid YAML: {problem}"), path=path, line=line) from None
         except yaml.YAMLError as exc:
