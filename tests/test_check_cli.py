@@ -229,6 +229,21 @@ def test_overlapping_buildings_are_merged_into_one_row(tmp_path):
     row = next(line.split() for line in result.stdout.splitlines() if line.split()[:1] == ["block"])
     # 1 m^3 block + 0.5 m^3 annex - their 0.2 x 0.7 x 0.5 m overlap
     assert row == ["block", "box", "+", "box", row[4], "yes", "1.430", "0.5", "0.5", "annex"]
+    assert "buildings[2]: touches or overlaps building 'block': merged into one solid 'block' + 'annex'" in result.stdout
+
+
+def test_buildings_sharing_a_face_are_merged_with_a_located_warning(tmp_path):
+    data = copy.deepcopy(BASE)
+    # the block spans x in [-0.5, 0.5]: the annex's west face is the block's east face
+    data["buildings"].append({"name": "annex", "shape": "box", "size": [1.0, 1.0, 1.0], "center": [1.0, 0.0, 0.0]})
+    path, text = _write(tmp_path, data)
+    result = _check(path)
+    assert result.exit_code == 0, result.output
+    assert result.stderr == ""
+    warning = (f"warning: {path}:{_line(text, 'name: annex')}: buildings[2]: touches or overlaps building "
+               "'block': merged into one solid 'block' + 'annex'")
+    assert warning in " ".join(result.stdout.split()), result.stdout
+    assert result.stdout.count("merged into one solid") == 1
 
 
 def test_misspelt_key_in_block_mapping_beats_the_missing_key_it_causes(tmp_path):

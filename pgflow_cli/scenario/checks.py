@@ -209,6 +209,9 @@ def _risks(scenario: Scenario, meshes: tuple[BuildingMesh, ...], grown: tuple[Bu
     risks: list[Problem] = []
     for mesh in meshes:
         loc = ("buildings", index_of[mesh.names[0]])
+        for name in mesh.names[1:]:
+            risks.append((("buildings", index_of[name]), f"touches or overlaps building {mesh.names[0]!r}: merged into "
+                                                         f"one solid {_label(mesh)}"))
         if mesh.panel_size < guidance.panel_size:
             risks.append((loc, f"panel size lowered from {guidance.panel_size:g} to {mesh.panel_size:.3g} m "
                                f"to resolve its thinnest wall ({mesh.min_thickness:.3g} m)"))

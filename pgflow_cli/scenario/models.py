@@ -353,7 +353,9 @@ class Scenario(_Model):
     name: Name = Field(description="scenario name (used in log folder names)")
     arena: Arena
     guidance: GuidanceConfig = GuidanceConfig()
-    buildings: tuple[Building, ...] = Field((), description="closed obstacles; touching ones are merged")
+    buildings: tuple[Building, ...] = Field((), description="closed obstacles; ones that overlap or share a face are merged into one "
+                                                          "solid (with a warning); ones that touch only along an edge or at a "
+                                                          "corner, or stand less than 1 cm apart, are refused")
     drones: tuple[Drone, ...] = Field(min_length=1, description="the vehicles")
     targets: tuple[Target, ...] = Field((), description="moving targets that drones can follow")
     sim: SimConfig = Field(SimConfig(), description="simulated drones for pgflow sim")
