@@ -295,6 +295,18 @@ def test_mesh_file_is_scaled_and_placed(tmp_path):
     assert_outward_solid(mesh)
 
 
+def test_a_mesh_file_center_is_its_bounding_box_base(tmp_path):
+    """`center` is where the centre of the file's bounding-box base lands (as the README says), wherever the file has it."""
+    tower = trimesh.creation.box(extents=[2, 1, 3])
+    tower.apply_translation([10, -20, 5])                      # footprint centre (10, -20), lowest point z = 3.5
+    tower.export(tmp_path / "off.stl")
+    building = scenario([{"name": "scan", "shape": "mesh", "file": "off.stl", "scale": 0.5,
+                          "center": [1, 2, 0.25], "yaw_deg": 90}], base_dir=tmp_path).buildings[0]
+    mesh = geo.building_mesh(building, PANEL, tmp_path)
+    # scaled to 1 x 0.5 x 1.5, yawed about its base centre, base centre moved to (1, 2, 0.25)
+    np.testing.assert_allclose(mesh.bounds, [[0.75, 1.5, 0.25], [1.25, 2.5, 1.75]], atol=1e-9)
+
+
 @pytest.mark.parametrize("suffix", ["obj", "ply", "glb"])
 def test_mesh_file_formats(tmp_path, suffix):
     trimesh.creation.box(extents=[1, 2, 3]).export(tmp_path / f"b.{suffix}")

@@ -157,7 +157,8 @@ class GuidanceConfig(_Model):
 
 class _Building(_Model):
     name: Name = Field(description="unique building name")
-    center: Point = Field(description="base centre on the ground (a torus: its centre), m")
+    center: Point = Field(description="base centre on the ground (a torus: its centre; a mesh: where the centre of "
+                                      "its bounding box's base goes), m")
     yaw_deg: Angle = Field(0.0, description="rotation about z, degrees counter-clockwise from east, -360 to 360")
 
 
