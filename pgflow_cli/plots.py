@@ -118,8 +118,6 @@ def draw_scene(axes: Sequence[Axes], views: Sequence[View], meshes: Sequence[Bui
     colors: dict[str, str] = {}
     if scenario is not None:
         colors = drone_colors(drone.name for drone in scenario.drones)
-    corners = None
-    if scenario is not None:
         bounds = np.asarray(scenario.arena.bounds, dtype=float)
         corners = np.array([[bounds[i, 0], bounds[j, 1], bounds[k, 2]]
                             for i in (0, 1) for j in (0, 1) for k in (0, 1)])
@@ -246,7 +244,7 @@ def flight_figure(flight: FlightLog, meshes: Sequence[MeshRecord], scenario: Sce
             xy = view.project(p[:, i])
             ax.plot(xy[:, 0], xy[:, 1], "-", color=colors[name], linewidth=width, alpha=PATH_ALPHA,
                     solid_capstyle="round", zorder=2 + i / len(names), gid=f"path {name}")
-            ax.plot(*xy[-1], "s", color=colors[name], markersize=5, markeredgecolor="black",
+            ax.plot(xy[-1:, 0], xy[-1:, 1], "s", color=colors[name], markersize=5, markeredgecolor="black",
                     markeredgewidth=0.5, zorder=3.5)
             if flight.setup.follow[i] is not None:
                 goals = view.project(flight.goals[:, i])

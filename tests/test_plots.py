@@ -233,3 +233,11 @@ def test_the_clock_of_the_animation_sits_off_the_views(tmp_path):
         assert not clock.overlaps(ax.bbox)                # not on the arena line, nor anywhere in a view
     low, high = animation.figure.axes[0].transAxes.inverted().transform(clock.get_points())
     assert low[1] > 1.0 or high[0] < 0.0                  # in the top view's axes coords: above or left of it
+
+
+def test_a_log_without_ticks_still_plots(tmp_path):
+    scene = scenario(drones=two_drones(), tmp_path=tmp_path)
+    flight, meshes = flight_log(tmp_path, scene, np.zeros((0, 2, 3)))
+    figure = flight_figure(flight, meshes, scene)
+    assert not [line for ax in figure.axes for line in ax.lines if line.get_gid() == "closest-approach"]
+    pixels(figure)
