@@ -143,7 +143,7 @@ def _silence(stats, info) -> str:
 
 
 def mocap(
-    scenario: Optional[Path] = typer.Argument(None, metavar="[SCENARIO]",
+    scenario: Optional[Path] = typer.Argument(None, metavar="SCENARIO",
                                               help="take the mocap settings and drone names from this scenario"),
     server: Optional[str] = typer.Option(None, "--server", metavar="IP", help="Motive's address"),
     local: Optional[str] = typer.Option(None, "--local", metavar="IP",

@@ -14,8 +14,8 @@ from pgflow_cli.cli.render import progress_bar, report_tables, resimulation, sim
 def sim(
     scenario: Path = typer.Argument(..., metavar="SCENARIO", help="the scenario YAML file"),
     duration: Optional[float] = typer.Option(None, "--duration", metavar="S", min=0,
-                                             help="longest flight in simulated seconds [default: the scenario's sim.duration_s]"),
-    seed: Optional[int] = typer.Option(None, "--seed", metavar="N", help="noise seed [default: the scenario's sim.seed]"),
+                                             help="longest flight in simulated seconds (default: the scenario's sim.duration_s)"),
+    seed: Optional[int] = typer.Option(None, "--seed", metavar="N", help="noise seed (default: the scenario's sim.seed)"),
     out: Path = typer.Option(Path("logs"), "--out", metavar="DIR", help="the log folder goes under this folder"),
     realtime: bool = typer.Option(False, "--realtime", help="pace the loop to the wall clock, as fly does"),
     plot: Optional[Path] = typer.Option(None, "--plot", metavar="FILE.png",
