@@ -8,7 +8,7 @@ from rich.console import Console
 
 from pgflow_cli.bench import (BLOCK_SIZE_M, CLEARANCE_M, FLIGHT_BAND_M, PITCH_M, TOWER_SHAPE, ReferenceGuidance,
                               angle_deg, bench_scene, gemm_gflops, grid_centers, run_bench)
-from pgflow_cli.cli.render import bench_tables
+from pgflow_cli.cli.render import bench_tables, ms_cell
 from pgflow_cli.flow import PanelSolver, point_source_velocity, source_triangle_velocity
 from pgflow_cli.guidance import Guidance
 from pgflow_cli.scenario import GuidanceConfig
@@ -127,7 +127,7 @@ def test_bench_report_renders_as_tables_and_json(tiny_report):
         console.print(table)
     text = console.export_text()
     for r in tiny_report.cases:
-        assert f"{1e3 * r.median_s:.2f}" in text and str(r.panels) in text
+        assert f" {ms_cell(r.median_s)} " in text and str(r.panels) in text
     assert "scale mode" in text and f"{tiny_report.scale_errors[1].max_angle_deg:.3f}" in text
     data = json.loads(json.dumps(tiny_report.as_dict()))
     assert data["cases"][2]["buildings"] == 2 and data["scale"][0]["drones"] == 6

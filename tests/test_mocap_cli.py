@@ -95,8 +95,8 @@ def test_table_without_json():
         result = run_mocap("--server", SERVER, "--local", CLIENT, "--unicast", "--command-port",
                            str(server.command_port), "--duration", "0.6")
     assert result.exit_code == 0, result.output
-    lines = {line.split()[1]: line for line in result.stdout.splitlines() if line.strip().startswith(("│", "|"))
-             and len(line.split()) > 2 and line.split()[1].isdigit()}
+    lines = {line.split()[0]: line for line in result.stdout.splitlines()
+             if len(line.split()) > 2 and line.split()[0].isdigit()}
     assert "0.750" in lines["1"] and "-2.000" in lines["1"] and "30.0" in lines["1"]
 
 

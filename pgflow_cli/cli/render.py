@@ -11,6 +11,40 @@ from __future__ import annotations
 #: Columns of the bench tables when printed to a file or a pipe.
 BENCH_WIDTH = 100
 
+#: The look of every table: a rule under the header, columns two spaces apart, no edge padding, so
+#: that each fits an 80-column terminal.
+TABLE_STYLE = dict(title_justify="left", caption_justify="left", pad_edge=False, collapse_padding=True,
+                   show_edge=False)
+
+
+def _table(title: str, **options):
+    from rich.box import SIMPLE_HEAD
+    from rich.table import Table
+
+    return Table(title=title, box=SIMPLE_HEAD, **{**TABLE_STYLE, **options})
+
+
+def _stacked(points) -> str:
+    """Points as a path, one point a line, so that a narrow column never breaks a point's tuple."""
+    from pgflow_cli.scenario.load import format_point
+
+    return " →\n".join(format_point(point) for point in points)
+
+
+def ms_cell(seconds: float) -> str:
+    """A step time for a table cell, in ms with three significant digits (two decimals below 10 ms)."""
+    ms = 1e3 * seconds
+    return f"{ms:.0f}" if ms >= 100.0 else f"{ms:.1f}" if ms >= 10.0 else f"{ms:.2f}"
+
+
+def rate_cell(gflops: float) -> str:
+    """A GFLOP/s rate for a table cell: two significant digits below 10, "-" for no measurement."""
+    import math
+
+    if not math.isfinite(gflops) or gflops <= 0.0:
+        return "-"
+    return f"{gflops:.0f}" if gflops >= 10.0 else f"{gflops:.2g}"
+
 
 def progress_bar(verb: str, console):
     """The bar of a flight in progress on ``console`` (stderr), shown only on a terminal."""
@@ -28,32 +62,24 @@ def scene_summary(scenario) -> str:
     from pgflow_cli.scenario.load import format_point as xyz
 
     arena, guidance = scenario.arena, scenario.guidance
-    return (f"[bold]{scenario.name}[/]  arena {xyz(arena.bounds[0])} to {xyz(arena.bounds[1])} m, "
+    return (f"[bold]{scenario.name}[/]: arena {xyz(arena.bounds[0])} to {xyz(arena.bounds[1])} m\n"
             f"{guidance.rate_hz:g} Hz, {guidance.speed:g} m/s, panel size {guidance.panel_size:g} m, "
             f"ground {'on' if guidance.ground else 'off'}")
 
 
 def scene_tables(scene) -> list:
-    """Rich tables of a checked scene: buildings (meshes), drones, targets."""
-    from pgflow_cli.scenario.load import format_point as xyz
-
-    from rich.box import SIMPLE_HEAD
-    from rich.table import Table
-
+    """Rich tables of a checked scene: buildings (meshes), drones, targets; each fits 80 columns."""
     import numpy as np
 
     from pgflow_cli.flow import ground_faces
-    from pgflow_cli.scenario import standoff
-    from pgflow_cli.scenario import WaypointTarget
+    from pgflow_cli.scenario import WaypointTarget, standoff
+    from pgflow_cli.scenario.load import format_point as xyz
 
     scenario = scene.scenario
-    style = dict(title_justify="left", box=SIMPLE_HEAD, pad_edge=False, collapse_padding=True)
-    buildings = Table(title="buildings", **style)
-    for column, justify in (("name", "left"), ("shape", "left"), ("triangles", "right"),
-                            ("watertight", "center"), ("volume m³", "right"),
-                            ("thinnest m", "right"), ("panel m", "right"), ("merged", "left")):
-        buildings.add_column(column, justify=justify, no_wrap=column == "name",
-                             min_width=max(len(word) for word in column.split()))
+    buildings = _table("buildings")
+    for column, justify in (("name", "left"), ("shape", "left"), ("panels", "right"), ("closed", "center"),
+                            ("vol m³", "right"), ("thin m", "right"), ("panel m", "right"), ("merged", "left")):
+        buildings.add_column(column, justify=justify, overflow="fold")
     for mesh in scene.meshes:
         panel = f"{mesh.panel_size:.3g}"
         if mesh.panel_size < scenario.guidance.panel_size:
@@ -65,27 +91,28 @@ def scene_tables(scene) -> list:
     guidance_panels = sum(int(np.count_nonzero(~ground_faces(mesh.mesh.triangles))) if scenario.guidance.ground
                           else len(mesh.mesh.faces) for mesh in scene.guidance_meshes)
     flow_panel = scenario.guidance.flow_panel_size or scenario.guidance.panel_size
-    buildings.caption = (f"{sum(len(mesh.mesh.faces) for mesh in scene.meshes)} panels in all; guidance solves "
-                         f"{guidance_panels} panels of the bodies grown by {standoff(scenario):g} m "
+    buildings.caption = (f"closed: the mesh is watertight; thin: its thinnest part; merged: the buildings "
+                         f"joined into it. {sum(len(mesh.mesh.faces) for mesh in scene.meshes)} panels in all; "
+                         f"guidance solves {guidance_panels} panels of the bodies grown by {standoff(scenario):g} m "
                          f"(panel size {flow_panel:g} m)")
 
-    drones = Table(title="drones", **style)
-    for column in ("name", "start", "goals / follow", "radius m", "tello", "rigid body"):
-        drones.add_column(column, no_wrap=column in ("name", "start"))
+    drones = _table("drones")
+    for column in ("name", "start", "goals / follow", "radius m", "tello", "body"):
+        # a point never breaks across lines: the goals are stacked one a line instead
+        drones.add_column(column, no_wrap=column in ("start", "goals / follow"), overflow="fold")
     for drone in scenario.drones:
-        mission = (" → ".join(xyz(goal) for goal in drone.goals) if drone.goals
-                   else f"follows {drone.follow}")
+        mission = _stacked(drone.goals) if drone.goals else f"follows {drone.follow}"
         drones.add_row(drone.name, xyz(drone.start), mission, f"{drone.radius:g}",
                        drone.tello.ip if drone.tello else "-",
                        "-" if drone.rigid_body is None else str(drone.rigid_body))
 
-    targets = Table(title="targets", **style)
+    targets = _table("targets")
     for column in ("name", "kind", "path / start", "speed m/s", "details"):
-        targets.add_column(column)
+        targets.add_column(column, no_wrap=column == "path / start", overflow="fold")
     for target in scenario.targets:
         if isinstance(target, WaypointTarget):
-            targets.add_row(target.name, target.kind, " → ".join(xyz(p) for p in target.points),
-                            f"{target.speed:g}", "loops" if target.loop else "once")
+            targets.add_row(target.name, target.kind, _stacked(target.points), f"{target.speed:g}",
+                            "loops" if target.loop else "once")
         else:
             targets.add_row(target.name, target.kind, xyz(target.start), f"{target.speed:g}",
                             f"seed {target.seed}, new heading every {target.hold_s:g} s")
@@ -97,19 +124,15 @@ def scene_tables(scene) -> list:
 
 def report_tables(report) -> list:
     """The flight report (shared by sim, replay and fly): a table per drone and a verdict line."""
-    from rich import box
-    from rich.table import Table
-
-    table = Table(title=f"flight report: {report.ticks} ticks, {report.t_end_s:.2f} s", title_justify="left",
-                  box=box.SIMPLE_HEAD, caption_justify="left",
-                  caption="goals: reached/total, or the target followed and the distance to it at the end; "
-                          "done: landed (goals) or done at a stopped target; sep: least distance to another "
-                          "drone; clear: least clearance to a building; coll: collisions (drone, building, "
-                          "ground); breach: geofence breaches")
+    table = _table(f"flight report: {report.ticks} ticks, {report.t_end_s:.2f} s",
+                    caption="goals: reached/total, or the target followed and the distance to it at the end; "
+                           "done: landed (goals) or done at a stopped target; sep: least distance to another "
+                           "drone; clear: least clearance to a building; coll: collisions (drone, building, "
+                           "ground); breach: geofence breaches")
     for column, justify in (("drone", "left"), ("goals", "left"), ("done s", "right"), ("path m", "right"),
                             ("sep m", "right"), ("to", "left"), ("clear m", "right"),
                             ("coll", "right"), ("breach", "right")):
-        table.add_column(column, justify=justify)
+        table.add_column(column, justify=justify, no_wrap=column == "goals", overflow="fold")
     for d in report.drones:
         if d.follow is None:
             goals = f"{d.goals_reached}/{d.goals_total}"
@@ -154,21 +177,20 @@ def resimulation(result) -> str:
 
 def plan_table(scenario, pre):
     """The flight plan shown before take-off: what pre-flight measured, per drone."""
-    from pgflow_cli.scenario.load import format_point as xyz
-
     import math
 
-    from rich.table import Table
+    from pgflow_cli.scenario.load import format_point as xyz
 
-    table = Table(title=f"flight plan: {scenario.name}, {len(scenario.drones)} drones", title_justify="left")
+    table = _table(f"flight plan: {scenario.name}, {len(scenario.drones)} drones",
+                   caption="bat: battery; body: rigid body; off: horizontal distance from the scenario's start; "
+                           "Hz: mocap samples per second; goals: how many, or the target followed")
     for column, justify in (("drone", "left"), ("tello", "left"), ("bat %", "right"), ("body", "right"),
-                            ("at m (mocap)", "left"), ("off start m", "right"), ("Hz", "right"),
-                            ("goals", "left")):
-        table.add_column(column, justify=justify, no_wrap=True)
+                            ("mocap at m", "left"), ("off m", "right"), ("Hz", "right"), ("goals", "left")):
+        table.add_column(column, justify=justify, no_wrap=column == "mocap at m", overflow="fold")
     for i, drone in enumerate(scenario.drones):
         position = pre.mocap.positions[i]
         offset = math.hypot(position[0] - drone.start[0], position[1] - drone.start[1])
-        mission = str(len(drone.goals)) if drone.goals else f"follows {drone.follow}"
+        mission = str(len(drone.goals)) if drone.goals else f"→ {drone.follow}"
         battery = pre.batteries.get(drone.name)
         table.add_row(drone.name, drone.tello.ip, "-" if battery is None else str(battery), str(drone.rigid_body),
                       xyz(position.round(2)), f"{offset:.2f}", f"{pre.mocap.rates_hz[i]:.0f}", mission)
@@ -211,15 +233,13 @@ def mocap_table(rows: list[dict], drones: dict, title: str):
     """The live table of ``pgflow mocap``: one row per rigid body (ENU metres, yaw CCW from east)."""
     import math
 
-    from rich.table import Table
-
     from pgflow_cli.natnet.frames import yaw_from_quaternion
 
-    table = Table(title=title, title_justify="left")
+    table = _table(title)
     for column, justify in (("id", "right"), ("name", "left"), ("drone", "left"), ("x m", "right"), ("y m", "right"),
-                            ("z m", "right"), ("yaw °", "right"), ("tracked", "center"), ("rate Hz", "right"),
+                            ("z m", "right"), ("yaw °", "right"), ("tracked", "center"), ("Hz", "right"),
                             ("frames", "right")):
-        table.add_column(column, justify=justify)
+        table.add_column(column, justify=justify, overflow="fold")
     for row in rows:
         p, q = row["position"], row["quaternion"]
         xyz_m = [f"{v:.3f}" for v in p] if p else ["-"] * 3
@@ -235,32 +255,27 @@ def mocap_table(rows: list[dict], drones: dict, title: str):
 
 def bench_tables(report) -> list:
     """Rich renderables of a bench report: the machine, the drones x buildings cases, the scale mode."""
-    from rich import box
-    from rich.table import Table
-
-    style = dict(title_justify="left", box=box.SIMPLE_HEAD, caption_justify="left", pad_edge=False,
-                 padding=(0, 1), collapse_padding=True)
-    machine = (f"machine: GEMM {report.gemm_size}³ {report.gemm_f32_gflops:.0f} GFLOP/s float32, "
-               f"{report.gemm_f64_gflops:.0f} GFLOP/s float64" + (" (quick run)" if report.quick else ""))
-    cases = Table(title="one guidance step, coupled solve vs the paper's algorithm as written", **style,
-                  caption="ms, p95: median and 95th percentile of one step (every drone's command); ref: the "
-                          "reference's step (~: scaled from its first drones); max°: largest angle between the "
-                          "two methods' commands; kept: A⁻ᵀ entries kept by the compression; GEMM: the "
-                          "machine's float32 GFLOP/s at the solve's shape (drones, panels) @ (panels, panels); "
-                          "step: 2 N n² / median, GFLOP/s" + "".join("\n" + note for note in report.notes))
+    machine = (f"machine: GEMM {report.gemm_size}³ {rate_cell(report.gemm_f32_gflops)} GFLOP/s float32, "
+               f"{rate_cell(report.gemm_f64_gflops)} GFLOP/s float64" + (" (quick run)" if report.quick else ""))
+    cases = _table("one guidance step, coupled solve vs the paper's algorithm as written",
+                   caption="ms, p95: median and 95th percentile of one step (every drone's command); ref: the "
+                           "reference's step (~: scaled from its first drones); max°: largest angle between the "
+                           "two methods' commands; kept: A⁻ᵀ entries kept by the compression; GEMM: the "
+                           "machine's float32 GFLOP/s at the solve's shape (drones, panels) @ (panels, panels); "
+                           "step: 2 N n² / median, GFLOP/s" + "".join("\n" + note for note in report.notes))
     for column in ("drones", "bldgs", "panels", "ms", "p95", "ref ms", "speed", "max°", "kept", "GEMM", "step"):
-        cases.add_column(column, justify="right")
+        cases.add_column(column, justify="right", no_wrap=True)
     for r in report.cases:
         partial = r.reference_drones < r.drones
-        cases.add_row(str(r.drones), str(r.buildings), str(r.panels), f"{1e3 * r.median_s:.2f}",
-                      f"{1e3 * r.p95_s:.2f}", ("~" if partial else "") + f"{1e3 * r.reference_s:.0f}",
-                      f"{r.speedup:.0f}x", f"{r.max_angle_deg:.1e}", f"{100 * r.kept_fraction:.0f}%",
-                      f"{r.gemm_gflops:.0f}", f"{r.step_gflops:.0f}")
+        angle = f"{r.max_angle_deg:.1e}".replace("e-0", "e-").replace("e+0", "e+") if r.max_angle_deg else "0"
+        cases.add_row(str(r.drones), str(r.buildings), str(r.panels), ms_cell(r.median_s), ms_cell(r.p95_s),
+                      ("~" if partial else "") + f"{1e3 * r.reference_s:.0f}",
+                      f"{r.speedup:.0f}x", angle, f"{100 * r.kept_fraction:.0f}%",
+                      rate_cell(r.gemm_gflops), rate_cell(r.step_gflops))
     tables = [machine, cases]
     if report.scale:
-        scale = Table(title="scale mode step", **style,
-                      caption="clusters of close buildings solved alone; each drone coupled to the clusters near "
-                              "it or its goal, the others as dipoles")
+        scale = _table("scale mode step", caption="clusters of close buildings solved alone; each drone coupled "
+                                                  "to the clusters near it or its goal, the others as dipoles")
         for column in ("drones", "bldgs", "panels", "ms", "p95", "rate Hz"):
             scale.add_column(column, justify="right")
         for r in report.scale:
@@ -268,8 +283,8 @@ def bench_tables(report) -> list:
                           f"{1e3 * r.p95_s:.1f}", f"{r.rate_hz:.1f}")
         tables.append(scale)
     if report.scale_errors:
-        errors = Table(title="scale mode vs coupled solve", **style,
-                       caption="max°, mean°: the angle between the two commands, over every drone of the scene")
+        errors = _table("scale mode vs coupled solve",
+                        caption="max°, mean°: the angle between the two commands, over every drone of the scene")
         for column in ("drones", "bldgs", "panels", "max°", "mean°"):
             errors.add_column(column, justify="right")
         for r in report.scale_errors:
