@@ -55,20 +55,34 @@ FLIGHT_BAND_M = (0.3, 1.8)
 #: The free region extends this far beyond the outermost buildings' centres, m.
 MARGIN_M = PITCH_M / 2.0
 
-#: Timed repetitions of each case's step (after one warm-up step).
-REPEATS = 21
-QUICK_REPEATS = 5
 
-#: Seconds of reference computation per case, at least one drone: beyond it
-#: the reference is timed on the first drones only and its step time scaled
-#: by N / k (its work per drone is the same for every drone).
-REFERENCE_BUDGET_S = 30.0
-QUICK_REFERENCE_BUDGET_S = 1.0
+@dataclass(frozen=True)
+class BenchPlan:
+    """What a bench run measures, and how long.
 
-#: GEMM rate measurements: repetitions (median taken) and the square size of
-#: the machine's headline number.
-GEMM_REPEATS = 5
-GEMM_SQUARE = 2048
+    cases : (drones, buildings) of the coupled solve against the reference
+    scale, scale_errors : (drones, buildings) timed in the scale mode, and compared with the coupled solve
+    repeats : timed repetitions of each step, after a warm-up step
+    reference_budget_s : reference work per case, s; beyond it the reference runs on its first k drones
+        only and its step time is scaled by N / k (its work per drone is the same for every drone)
+    gemm_size, gemm_repeats : the headline GEMM's square size and repetitions
+    """
+
+    cases: tuple[tuple[int, int], ...]
+    scale: tuple[tuple[int, int], ...]
+    scale_errors: tuple[tuple[int, int], ...]
+    repeats: int
+    reference_budget_s: float
+    gemm_size: int
+    gemm_repeats: int
+
+
+FULL_PLAN = BenchPlan(cases=tuple((d, b) for b in BUILDING_COUNTS for d in DRONE_COUNTS), scale=((1000, 100),),
+                      scale_errors=((100, 10), (200, 20)), repeats=21, reference_budget_s=30.0,
+                      gemm_size=2048, gemm_repeats=5)
+#: ``--quick``: the grid's smallest and largest scenes, a quarter of the scale mode's city, shorter measurements.
+QUICK_PLAN = BenchPlan(cases=tuple((d, b) for b in (1, 10) for d in (1, 10, 100)), scale=((1000, 25),),
+                       scale_errors=((100, 10),), repeats=5, reference_budget_s=0.5, gemm_size=1024, gemm_repeats=3)
 
 _CANDIDATE_BATCH = 4096
 
@@ -286,7 +300,7 @@ def timed(step: Callable[[], object], repeats: int, *, warm_up: bool = True) -> 
     return out
 
 
-def gemm_gflops(m: int, k: int, n: int, *, dtype=np.float32, repeats: int = GEMM_REPEATS) -> float:
+def gemm_gflops(m: int, k: int, n: int, *, dtype=np.float32, repeats: int = 5) -> float:
     """The machine's measured rate of one (m, k) @ (k, n) matrix product, GFLOP/s (median of repeats)."""
     rng = np.random.default_rng(0)
     a = rng.standard_normal((m, k)).astype(dtype)
@@ -438,30 +452,23 @@ def _scale_error(drones: int, buildings: int, seed: int, coupled: Guidance | Non
 
 def run_bench(*, quick: bool = False, cases: Sequence[tuple[int, int]] | None = None,
               scale: Sequence[tuple[int, int]] | None = None, scale_errors: Sequence[tuple[int, int]] | None = None,
-              seed: int = 0, gemm_size: int = GEMM_SQUARE, progress: Callable[[str], None] | None = None) -> BenchReport:
-    """Run the bench.
-
-    quick : fewer repetitions and a smaller reference budget (under a minute)
-    cases : (drones, buildings) of the coupled solve; default the DRONE_COUNTS x BUILDING_COUNTS grid
-    scale : (drones, buildings) timed in the scale mode; default 1000 x 100
-    scale_errors : (drones, buildings) where the scale mode is compared with
-        the coupled solve; default 100 x 10 (and 200 x 20 unless quick)
-    progress : called with a short description before each measurement
-    """
+              seed: int = 0, gemm_size: int | None = None,
+              progress: Callable[[str], None] | None = None) -> BenchReport:
+    """Run the FULL_PLAN, or the QUICK_PLAN when ``quick``; cases, scale, scale_errors and gemm_size
+    replace the plan's when given. progress is called with a short description before each measurement."""
     def say(message: str) -> None:
         log.debug("bench: %s", message)
         if progress is not None:
             progress(message)
 
-    repeats = QUICK_REPEATS if quick else REPEATS
-    budget = QUICK_REFERENCE_BUDGET_S if quick else REFERENCE_BUDGET_S
-    cases = [(d, b) for b in BUILDING_COUNTS for d in DRONE_COUNTS] if cases is None else list(cases)
-    scale = [(1000, 100)] if scale is None else list(scale)
-    if scale_errors is None:
-        scale_errors = [(100, 10)] + ([] if quick else [(200, 20)])
+    plan = QUICK_PLAN if quick else FULL_PLAN
+    repeats, budget = plan.repeats, plan.reference_budget_s
+    cases, scale = plan.cases if cases is None else cases, plan.scale if scale is None else scale
+    scale_errors = plan.scale_errors if scale_errors is None else scale_errors
+    gemm_size = plan.gemm_size if gemm_size is None else gemm_size
     say(f"GEMM {gemm_size}^3")
-    gemm32 = gemm_gflops(gemm_size, gemm_size, gemm_size, dtype=np.float32)
-    gemm64 = gemm_gflops(gemm_size, gemm_size, gemm_size, dtype=np.float64)
+    gemm32 = gemm_gflops(gemm_size, gemm_size, gemm_size, dtype=np.float32, repeats=plan.gemm_repeats)
+    gemm64 = gemm_gflops(gemm_size, gemm_size, gemm_size, dtype=np.float64, repeats=plan.gemm_repeats)
     results = []
     coupled: dict[int, Guidance] = {}
     for buildings in sorted({b for _, b in cases}):
@@ -485,9 +492,8 @@ def run_bench(*, quick: bool = False, cases: Sequence[tuple[int, int]] | None = 
     notes = []
     partial = [r for r in results if r.reference_drones < r.drones]
     if partial:
-        notes.append("~ the reference timed on its first k drones and scaled by N / k "
-                     f"({budget:g} s per case): " +
-                     ", ".join(f"{r.drones}x{r.buildings} on {r.reference_drones}" for r in partial))
+        notes.append(f"~ the reference timed on its first k drones and scaled by N / k ({budget:g} s per case): "
+                     + ", ".join(f"{r.drones}x{r.buildings} on {r.reference_drones}" for r in partial))
     return BenchReport(quick=quick, gemm_size=gemm_size, gemm_f32_gflops=gemm32, gemm_f64_gflops=gemm64,
                        cases=tuple(results), scale=tuple(scale_results), scale_errors=tuple(errors),
                        notes=tuple(notes))

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from rich.console import Console
 
-from pgflow_cli.bench import (BLOCK_SIZE_M, CLEARANCE_M, FLIGHT_BAND_M, PITCH_M, TOWER_SHAPE, ReferenceGuidance,
-                              angle_deg, bench_scene, gemm_gflops, grid_centers, run_bench)
+from pgflow_cli.bench import (BLOCK_SIZE_M, CLEARANCE_M, FLIGHT_BAND_M, FULL_PLAN, PITCH_M, QUICK_PLAN, TOWER_SHAPE,
+                              BenchPlan, ReferenceGuidance, angle_deg, bench_scene, gemm_gflops, grid_centers,
+                              run_bench)
 from pgflow_cli.cli.render import bench_tables, ms_cell
 from pgflow_cli.flow import PanelSolver, point_source_velocity, source_triangle_velocity
 from pgflow_cli.guidance import Guidance
@@ -119,6 +120,25 @@ def test_bench_runs_tiny_cases(tiny_report):
     assert report.scale_errors[0].panels == report.cases[2].panels             # the 2-building scene
     assert all(0.0 <= e.mean_angle_deg <= e.max_angle_deg <= 1.0 for e in report.scale_errors)
     assert report.gemm_f32_gflops > 0 and report.gemm_f64_gflops > 0
+    assert {r.repeats for r in report.cases} == {QUICK_PLAN.repeats} and report.gemm_size == 64
+
+
+def test_quick_plan_does_a_fraction_of_the_full_work():
+    quick, full = QUICK_PLAN, FULL_PLAN
+    assert set(quick.cases) < set(full.cases) and len(quick.cases) <= len(full.cases) // 2
+    assert {b for _, b in quick.cases} == {min(b for _, b in full.cases), max(b for _, b in full.cases)}
+    assert quick.repeats <= 5 < full.repeats and quick.reference_budget_s <= 0.5
+    assert quick.gemm_size <= full.gemm_size // 2 and quick.gemm_repeats <= 3
+    assert len(quick.scale_errors) == 1 and max(b for _, b in quick.scale) <= max(b for _, b in full.scale) // 4
+
+
+def test_quick_runs_the_quick_plan(monkeypatch):
+    tiny = BenchPlan(cases=((2, 1),), scale=(), scale_errors=(), repeats=2, reference_budget_s=0.01, gemm_size=16,
+                     gemm_repeats=1)
+    monkeypatch.setattr("pgflow_cli.bench.QUICK_PLAN", tiny)
+    report = run_bench(quick=True)
+    assert [(r.drones, r.buildings, r.repeats) for r in report.cases] == [(2, 1, 2)]
+    assert report.quick and report.gemm_size == 16 and report.scale == () and report.scale_errors == ()
 
 
 def test_bench_report_renders_as_tables_and_json(tiny_report):

@@ -8,7 +8,8 @@ from pgflow_cli.cli.render import BENCH_WIDTH, bench_tables
 
 
 def bench(
-    quick: bool = typer.Option(False, "--quick", help="fewer repeats and a small reference budget: under a minute"),
+    quick: bool = typer.Option(False, "--quick", help="half the cases, fewer repeats, a smaller GEMM and scale-mode "
+                                                      "city: about 25 s on a quiet machine"),
     json_out: bool = typer.Option(False, "--json", help="print the results as one JSON object instead of tables"),
 ) -> None:
     """Time one guidance step for 1-100 drones among 1-10 buildings against the paper's algorithm, and the scale mode.
