@@ -372,12 +372,16 @@ def read_log(path: str | Path) -> FlightLog:
     drone are skipped and described in ``warnings``.  Raises :class:`LogError`
     when the file is missing or is not a pgflow log at all.
     """
-    path = Path(path)
+    given = path = Path(path)
     if path.is_dir():
         path = path / "log.csv"
+        if not path.is_file():
+            raise LogError(f"{given}: not a log.csv or a log folder (no log.csv in it)")
     if not path.is_file():
         raise LogError(f"{path}: no such log file")
     folder = path.parent
+    if not (folder / "meta.json").is_file():   # a scenario, a plot, any other file: do not blame a meta.json
+        raise LogError(f"{given}: not a log.csv or a log folder (no meta.json beside it)")
     setup = read_setup(folder)
     try:
         text = path.read_bytes().decode("utf-8", errors="replace")

@@ -1,6 +1,7 @@
 """Flight reports, plots and animations from a log folder; the replay command on damaged logs."""
 
 from datetime import datetime, timezone
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -166,3 +167,25 @@ def test_mp4_needs_ffmpeg(analytic_log, tmp_path):
     else:
         out = animate_flight(flight, meshes, None, tmp_path / "flight.mp4")
         assert out.read_bytes()[4:8] == b"ftyp"
+
+
+def test_replay_of_a_scenario_file_says_it_is_not_a_log():
+    scenario = Path(__file__).resolve().parents[1] / "scenarios" / "ring.yaml"
+    result = CliRunner().invoke(app, ["replay", str(scenario)])
+    assert result.exit_code == 2
+    assert result.stderr == f"{scenario}: not a log.csv or a log folder (no meta.json beside it)\n"
+    result = CliRunner().invoke(app, ["replay", str(scenario.parent)])
+    assert result.exit_code == 2
+    assert result.stderr == f"{scenario.parent}: not a log.csv or a log folder (no log.csv in it)\n"
+
+
+def test_replay_check_exits_1_for_a_failed_flight_and_0_for_a_clean_one(analytic_log, tmp_path):
+    failed, _ = analytic_log                                # green hit the ground and left the arena
+    assert CliRunner().invoke(app, ["replay", str(failed)]).exit_code == 0
+    checked = CliRunner().invoke(app, ["replay", str(failed), "--check"])
+    assert checked.exit_code == 1 and "flight FAILED" in checked.stdout
+    scenario = scene(tmp_path, [{"name": "red", "start": [-3, 2, 1], "goals": [[3, 2, 1]]}])
+    clean = run_sim(scenario, (block_mesh(),), out_dir=tmp_path / "clean", duration_s=20.0, guidance=StraightLine())
+    checked = CliRunner().invoke(app, ["replay", str(clean.folder), "--check"])
+    assert checked.exit_code == 0 and "flight OK" in checked.stdout
+

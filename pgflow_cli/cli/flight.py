@@ -73,10 +73,13 @@ def replay(
                                            help="write an animation of the flight (MP4 needs ffmpeg)"),
     resimulate: bool = typer.Option(False, "--resimulate",
                                     help="recompute the guidance from the logged poses and compare with the logged commands"),
+    check: bool = typer.Option(False, "--check",
+                               help="exit 1 when the flight failed (collision, breach, goal not reached), as sim does"),
 ) -> None:
     """Report, plot, animate or re-simulate a flight from its log folder alone.
 
-    Damaged rows are skipped with a warning. Exits 0 when the log could be read, 2 when it cannot.
+    Damaged rows are skipped with a warning. Exits 0 when the log could be read, 2 when it cannot;
+    with --check, 1 when the flight failed.
     """
     from rich.console import Console
 
@@ -91,7 +94,8 @@ def replay(
     for warning in flight.warnings:
         typer.echo(f"warning: {warning}", err=True)
     console = Console()
-    for renderable in report_tables(flight_report(flight, meshes)):
+    report = flight_report(flight, meshes)
+    for renderable in report_tables(report):
         console.print(renderable)
     scenario = None
     if plot is not None or animate is not None or resimulate:
@@ -113,3 +117,5 @@ def replay(
         with exit_on(ValueError, f"{flight.folder / 'scenario.yaml'}: cannot rebuild the guidance: "):
             guidance = Guidance.from_scenario(scenario)
         console.print(resimulation(resimulate_flight(flight, guidance)), highlight=False, soft_wrap=True)
+    if check and not report.success:
+        raise typer.Exit(EXIT_FLIGHT_FAILED)
