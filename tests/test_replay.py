@@ -189,3 +189,35 @@ def test_replay_check_exits_1_for_a_failed_flight_and_0_for_a_clean_one(analytic
     checked = CliRunner().invoke(app, ["replay", str(clean.folder), "--check"])
     assert checked.exit_code == 0 and "flight OK" in checked.stdout
 
+
+@pytest.mark.parametrize("option, name, problem", [
+    ("--animate", "flight.avi", "an animation is a .gif or an .mp4 file, not .avi"),
+    ("--animate", "flight.mp4", "MP4 needs ffmpeg, which is not on the PATH; install it or write a .gif"),
+    ("--plot", "paths.avi", "matplotlib cannot write a .avi file; use .png (or "),
+])
+def test_replay_refuses_a_bad_output_before_the_report(analytic_log, tmp_path, monkeypatch, option, name, problem):
+    import shutil
+
+    monkeypatch.setattr(shutil, "which", lambda command: None)      # no ffmpeg, whatever this machine has
+    folder, _ = analytic_log
+    result = CliRunner().invoke(app, ["replay", str(folder), option, str(tmp_path / name)])
+    assert result.exit_code == 2
+    assert result.stderr.startswith(f"{option} {tmp_path / name}: {problem}")
+    assert result.stderr.count(str(tmp_path / name)) == 1 and result.stderr.count("\n") == 1
+    assert result.stdout == ""                                        # before the report, not after
+
+
+def test_an_mp4_that_ffmpeg_fails_to_write_is_one_line_naming_it_once(analytic_log, tmp_path, monkeypatch):
+    fake = tmp_path / "bin" / "ffmpeg"
+    fake.parent.mkdir()
+    fake.write_text("#!/bin/sh\ncat > /dev/null\nexit 3\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{fake.parent}:/usr/bin:/bin")
+    folder, _ = analytic_log
+    path = folder / "log.csv"
+    path.write_text("".join(path.read_text().splitlines(keepends=True)[:1 + 3 * 40]))   # one second
+    movie = tmp_path / "flight.mp4"
+    result = CliRunner().invoke(app, ["replay", str(folder), "--animate", str(movie)])
+    assert result.exit_code == 2
+    assert result.stderr == f"{movie}: ffmpeg failed (exit 3)\n"
+

@@ -101,3 +101,28 @@ def test_a_guidance_block_the_law_refuses_exits_2(tmp_path):
     assert result.exit_code == 2
     assert result.stderr.startswith(f"{path}:3: guidance: freestream ") and len(result.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "logs").exists()
+
+
+@pytest.mark.parametrize("plot, problem", [
+    ("blocker/paths.png", "{tmp}/blocker is a file, not a folder"),
+    ("paths.avi", "matplotlib cannot write a .avi file; use .png (or "),
+])
+def test_a_bad_plot_path_exits_2_before_flying(tmp_path, monkeypatch, plot, problem):
+    import pgflow_cli.sim
+
+    monkeypatch.setattr(pgflow_cli.sim, "run_sim", lambda *a, **k: pytest.fail("flew before checking --plot"))
+    (tmp_path / "blocker").write_text("a file, not a folder")
+    path = tmp_path / "free.yaml"
+    path.write_text(SCENARIO)
+    out = tmp_path / "logs"
+    result = CliRunner().invoke(app, ["sim", str(path), "--out", str(out), "--plot", str(tmp_path / plot)])
+    assert result.exit_code == 2
+    assert result.stderr.startswith(f"--plot {tmp_path / plot}: {problem.format(tmp=tmp_path)}")
+    assert result.stderr.count("\n") == 1 and result.stdout == ""
+    assert not out.exists()                          # no log folder, not even the folder above it
+
+
+def test_a_plot_into_a_missing_folder_makes_the_folder(tmp_path):
+    result, _ = run(tmp_path, "--duration", "0.5", "--plot", str(tmp_path / "figures" / "today" / "paths.png"))
+    assert result.exit_code == 1, result.output      # half a second is not enough to finish
+    assert (tmp_path / "figures" / "today" / "paths.png").read_bytes()[:4] == b"\x89PNG"

@@ -8,6 +8,7 @@ from typing import Optional
 import typer
 
 from pgflow_cli.cli.errors import EXIT_FLIGHT_FAILED, EXIT_OK, exit_on, fail, reason
+from pgflow_cli.cli.outputs import check_outputs
 from pgflow_cli.cli.render import (fly_loop_summary, mocap_rows, mocap_table, plan_table, preflight_summary,
                                    progress_bar, report_tables)
 
@@ -44,7 +45,7 @@ def fly(
     `pgflow replay`. Exits 0 when every drone finished, 1 when the flight failed, 2 for bad
     input or a refused pre-flight (nothing took off).
     """
-    import os
+    check_outputs(("--out", "logs", out))
     import shlex
     import sys
 
@@ -63,10 +64,9 @@ def fly(
     refusals = check_plan(plan)
     if refusals:
         fail(f"{scenario}: {PreflightRefused(refusals)}")
-    with exit_on(OSError, f"{out}: cannot write logs there: "):
+    # made before anything takes off, so that a flight never fails for want of its log folder
+    with exit_on(OSError, f"--out {out}: cannot write the log folders there: "):
         out.mkdir(parents=True, exist_ok=True)
-        if not os.access(out, os.W_OK):
-            raise PermissionError(f"{out} is not writable")
     # the panel solve is factorized here, before anything takes off
     guidance = Guidance.from_scenario(plan)
     errors = Console(stderr=True)

@@ -2,13 +2,27 @@
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Optional
+from typing import Iterator, Optional
 
 import typer
 
-from pgflow_cli.cli.errors import EXIT_FLIGHT_FAILED, EXIT_OK, exit_on, fail
+from pgflow_cli.cli.errors import EXIT_FLIGHT_FAILED, EXIT_OK, exit_on, fail, reason
+from pgflow_cli.cli.outputs import check_outputs, make_parent
 from pgflow_cli.cli.render import progress_bar, report_tables, resimulation, sim_timing
+
+
+@contextmanager
+def _writing(option: str, path: Path) -> Iterator[None]:
+    """Turn a figure or animation that cannot be written into one line naming ``option`` and ``path``, exit 2."""
+
+    def describe(exc: BaseException) -> str:
+        text = reason(exc)   # the library's own messages already start with the path
+        return text if text.startswith(f"{path}:") else f"{option} {path}: cannot write it: {text}"
+
+    with exit_on((OSError, ValueError), describe=describe):
+        yield
 
 
 def sim(
@@ -25,6 +39,7 @@ def sim(
 
     Exits 0 when every drone finished without collision or geofence breach, 1 otherwise, 2 for bad input.
     """
+    check_outputs(("--out", "logs", out), ("--plot", "plot", plot))
     import shlex
     import sys
     import time
@@ -59,8 +74,8 @@ def sim(
     console.print(sim_timing(run.result, scene.scenario.guidance.rate_hz, time.perf_counter() - started, realtime),
                   highlight=False, soft_wrap=True)
     if plot is not None:
-        with exit_on((OSError, ValueError), f"{plot}: cannot write the plot: "):
-            plot_flight(flight, read_meshes(run.folder), stored_scenario(run.folder), plot)
+        with _writing("--plot", plot):
+            plot_flight(flight, read_meshes(run.folder), stored_scenario(run.folder), make_parent(plot))
         console.print(f"plot written to {plot}", highlight=False)
     raise typer.Exit(EXIT_OK if report.success else EXIT_FLIGHT_FAILED)
 
@@ -81,6 +96,7 @@ def replay(
     Damaged rows are skipped with a warning. Exits 0 when the log could be read, 2 when it cannot;
     with --check, 1 when the flight failed.
     """
+    check_outputs(("--plot", "plot", plot), ("--animate", "animation", animate))
     from rich.console import Console
 
     from pgflow_cli.logs import LogError, read_log, read_meshes
@@ -103,11 +119,14 @@ def replay(
             scenario = stored_scenario(flight.folder)
         except LogError as exc:
             typer.echo(f"warning: {exc}", err=True)
-    outputs = [(path, draw) for path, draw in ((plot, plot_flight), (animate, animate_flight)) if path is not None]
-    for path, draw in outputs:
-        with exit_on((OSError, ValueError), f"{path}: cannot write it: "):
-            draw(flight, meshes, scenario, path)
-        console.print(f"written to {path}", highlight=False)
+    if plot is not None:
+        with _writing("--plot", plot):
+            plot_flight(flight, meshes, scenario, make_parent(plot))
+        console.print(f"written to {plot}", highlight=False)
+    if animate is not None:
+        with _writing("--animate", animate):
+            animate_flight(flight, meshes, scenario, make_parent(animate))
+        console.print(f"written to {animate}", highlight=False)
     if resimulate:
         if scenario is None:
             fail("cannot re-simulate without the log's scenario.yaml")

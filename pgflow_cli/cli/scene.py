@@ -8,6 +8,7 @@ from typing import Optional
 import typer
 
 from pgflow_cli.cli.errors import exit_on
+from pgflow_cli.cli.outputs import check_outputs, make_parent
 from pgflow_cli.cli.render import scene_summary, scene_tables
 
 
@@ -20,6 +21,7 @@ def check(
 
     Exits 0 for a valid file, 2 with one line FILE:LINE: KEY: PROBLEM for an invalid one.
     """
+    check_outputs(("--plot", "plot", plot))
     from rich.console import Console
 
     from pgflow_cli.scenario import ScenarioError, load_scene
@@ -35,8 +37,8 @@ def check(
     if plot is not None:
         from pgflow_cli.plots import save_scene
 
-        with exit_on(OSError, f"{plot}: cannot write the plot: "):
-            save_scene(plot, scene.meshes, scene.scenario)
+        with exit_on(OSError, f"--plot {plot}: cannot write it: "):
+            save_scene(make_parent(plot), scene.meshes, scene.scenario)
         console.print(f"plot written to {plot}", highlight=False)
     console.print(f"[green]valid[/]: {scenario} ({len(scene.warnings)} warnings)", highlight=False)
 
