@@ -279,10 +279,28 @@ def preflight(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet")
 
 # ------------------------------------------------------------------ the flight
 
-class SummaryRecorder:
-    """Wraps the log writer: forwards ticks and events, and keeps the numbers of the flight summary."""
+@dataclass(frozen=True)
+class FlyStatus:
+    """A flight for a live view: (N,) State codes, goals reached, m to the current goal, pose age s, mocap Hz."""
 
-    def __init__(self, writer):
+    t: float
+    states: np.ndarray
+    goal_index: np.ndarray
+    to_goal_m: np.ndarray
+    mocap_age_s: np.ndarray
+    mocap_rate_hz: np.ndarray
+
+
+class SummaryRecorder:
+    """Wraps the log writer: forwards ticks and events, and keeps the numbers of the flight summary.
+
+    ``on_event`` is called with every event as it is recorded and ``on_status`` with a :class:`FlyStatus`
+    at most every ``status_period_s`` of wall time (a view, never per tick); a view that raises is switched off
+    with a logged error, so that it cannot stop a flight.
+    """
+
+    def __init__(self, writer, mocap: MocapPoses | None = None, on_event: Callable[[Event], None] | None = None,
+                 on_status: Callable[[FlyStatus], None] | None = None, status_period_s: float = 0.25):
         self.writer = writer
         self.ticks = 0
         self.first_wall = math.nan
@@ -291,6 +309,9 @@ class SummaryRecorder:
         self.loop_s_sum = 0.0
         self.late_s_max = 0.0
         self.events: list[Event] = []
+        self.mocap, self.on_event, self.on_status = mocap, on_event, on_status
+        self.status_period_s = float(status_period_s)
+        self._shown = -math.inf
 
     def write_tick(self, record: TickRecord) -> None:
         now = time.monotonic()
@@ -302,10 +323,26 @@ class SummaryRecorder:
         self.loop_s_max = max(self.loop_s_max, record.loop_s)
         self.late_s_max = max(self.late_s_max, record.late_s)
         self.writer.write_tick(record)
+        if self.on_status is not None and now - self._shown >= self.status_period_s:
+            self._shown = now
+            rates = self.mocap.last.rates_hz if self.mocap is not None else np.full(len(record.states), math.nan)
+            self._view(self.on_status, FlyStatus(record.t, record.states.copy(), record.goal_index.copy(),
+                                                 np.linalg.norm(record.goals - record.positions, axis=1),
+                                                 np.array(record.ages, dtype=float), rates.copy()))
 
     def write_events(self, events: Sequence[Event]) -> None:
         self.events.extend(events)
         self.writer.write_events(events)
+        if self.on_event is not None:
+            for event in events:
+                self._view(self.on_event, event)
+
+    def _view(self, show: Callable, what) -> None:
+        try:
+            show(what)
+        except Exception:
+            log.exception("the live view of the flight failed; the flight goes on without it")
+            self.on_event = self.on_status = None
 
     def kinds(self) -> dict[str, int]:
         counts: dict[str, int] = {}
@@ -334,7 +371,8 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
             meshes: Sequence | None = None, duration_s: float | None = None, dry_run: bool = False,
             out_dir: str | Path = "logs", command_line: str = "", preflight_result: Preflight | None = None,
             on_tick: Callable[[float], None] | None = None, guidance: GuidanceLaw | None = None,
-            mission: MissionConfig | None = None) -> FlyRun:
+            mission: MissionConfig | None = None, on_event: Callable[[Event], None] | None = None,
+            on_status: Callable[[FlyStatus], None] | None = None) -> FlyRun:
     """Take off, fly ``scenario`` through the shared loop paced to the wall clock, and land.
 
     ``duration_s`` (default ``fly.duration_s``) is the flight time after which
@@ -342,7 +380,9 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
     ``fly.lost_landing_s`` more.  However the loop ends, every drone not down is
     sent ``land`` (never blocking).  With ``dry_run`` the loop runs on live
     mocap without take-off, rc or land.  Exceptions other than an emergency stop
-    propagate, after landing every drone.
+    propagate, after landing every drone.  A live view gets every event as it is
+    recorded (``on_event``, take-off included) and a :class:`FlyStatus` a few times
+    a second (``on_status``); ``on_tick`` gets the loop time after every tick.
     """
     from pgflow_cli.tello import TelloError
 
@@ -376,7 +416,7 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
     wall0 = time.monotonic()
     with open_log(setup, out_dir, seed=None, source="fly-dry-run" if dry_run else "fly", command_line=command_line,
                   extra=extra) as writer:
-        recorder = SummaryRecorder(writer)
+        recorder = SummaryRecorder(writer, mocap, on_event, on_status)
         # a landing drone lost this long is down by its own land manoeuvre: its mission is over
         loop = scenario_loop(setup, source=mocap, sink=sink, monitors=monitors, clearance=clearance,
                              lost=lambda: mocap.lost_for(cfg.mocap_land_age_s + cfg.lost_landing_s),

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from itertools import cycle
 from pathlib import Path
-from typing import TYPE_CHECKING, Iterable, Sequence
+from typing import TYPE_CHECKING, Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -323,11 +323,12 @@ class FlightAnimation:
 
 
 def animate_flight(flight: FlightLog, meshes: Sequence[MeshRecord], scenario: Scenario | None,
-                   path: str | Path) -> Path:
+                   path: str | Path, on_frame: Callable[[int, int], None] | None = None) -> Path:
     """An animation of the flight: GIF (always) or MP4 (needs ffmpeg); raises ValueError otherwise.
 
     The scene is drawn once and each frame only redraws the drones (blitting),
-    so a minute of flight takes seconds, not minutes.
+    so a minute of flight takes seconds, not minutes.  ``on_frame`` is called
+    with (frames done, frames in all) after each frame (a progress bar).
     """
     import shutil
 
@@ -342,7 +343,14 @@ def animate_flight(flight: FlightLog, meshes: Sequence[MeshRecord], scenario: Sc
         raise ValueError(f"{flight.folder}: the log has no complete tick to animate")
 
     animation = FlightAnimation(flight, meshes, scenario)
-    render, frames = animation.render, animation.frames
+    frames = animation.frames
+
+    def render(k: int) -> np.ndarray:
+        image = animation.render(k)
+        if on_frame is not None:
+            on_frame(int(np.searchsorted(frames, k)) + 1, len(frames))
+        return image
+
     if suffix == ".gif":
         from PIL import Image
 

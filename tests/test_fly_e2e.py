@@ -194,6 +194,14 @@ def test_short_round_trip_in_natnet_41_completes_and_replays(tmp_path):
     kinds = [e.kind for e in read_events(folder)]
     assert kinds[0] == "takeoff" and kinds.count("goal_reached") == 4 and kinds.count("landed") == 2
     assert not {"mocap_stale", "geofence_hold", "land_all"} & set(kinds)
+    # off a terminal, fly's live view is one line per event on stderr, as the events happen
+    said = [line.split("] ", 1)[1] for line in flown.stderr.splitlines() if line.startswith("[")]
+    assert said[0].startswith("red, blue: take-off: airborne after ")
+    for name in ("red", "blue"):
+        mine = [line for line in said if line.startswith(f"{name}: ")]
+        assert mine == [f"{name}: goal reached: goal 1/2", f"{name}: goal reached: goal 2/2",
+                        f"{name}: landing: mission complete", mine[-1]], said
+        assert mine[-1].startswith(f"{name}: landed: z = ")
     assert replay_exit(folder) == 0
     report_numbers("short round trip", folder, wall_s)
 

@@ -221,3 +221,13 @@ def test_an_mp4_that_ffmpeg_fails_to_write_is_one_line_naming_it_once(analytic_l
     assert result.exit_code == 2
     assert result.stderr == f"{movie}: ffmpeg failed (exit 3)\n"
 
+
+def test_animation_frames_are_reported_as_they_are_drawn(analytic_log, tmp_path):
+    folder, _ = analytic_log
+    path = folder / "log.csv"
+    path.write_text("".join(path.read_text().splitlines(keepends=True)[:1 + 3 * 40]))   # one second
+    calls = []
+    animate_flight(read_log(folder), read_meshes(folder), None, tmp_path / "flight.gif",
+                   on_frame=lambda done, total: calls.append((done, total)))
+    frames = len(range(0, 40, round(RATE / ANIMATION_FPS)))
+    assert calls == [(k, frames) for k in range(1, frames + 1)]

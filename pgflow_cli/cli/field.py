@@ -9,8 +9,9 @@ import typer
 
 from pgflow_cli.cli.errors import EXIT_FLIGHT_FAILED, EXIT_OK, exit_on, fail, reason
 from pgflow_cli.cli.outputs import check_outputs
+from pgflow_cli.cli.progress import GUIDANCE_STAGE, FlightView, stage
 from pgflow_cli.cli.render import (fly_loop_summary, mocap_rows, mocap_table, plan_table, preflight_summary,
-                                   progress_bar, report_tables)
+                                   report_tables)
 
 #: The NatNet versions `pgflow arena` can stream, by their --natnet spelling.
 NATNET_VERSIONS = {"3.0": (3, 0), "4.1": (4, 1)}
@@ -59,7 +60,9 @@ def fly(
     from pgflow_cli.safety import PreflightRefused, check_plan
     from pgflow_cli.tello import TelloError, TelloFleet
 
-    scene = _load_scene(scenario)
+    errors = Console(stderr=True)
+    with stage(errors, f"meshing {scenario}"):
+        scene = _load_scene(scenario)
     plan = scene.scenario
     refusals = check_plan(plan)
     if refusals:
@@ -68,8 +71,8 @@ def fly(
     with exit_on(OSError, f"--out {out}: cannot write the log folders there: "):
         out.mkdir(parents=True, exist_ok=True)
     # the panel solve is factorized here, before anything takes off
-    guidance = Guidance.from_scenario(plan)
-    errors = Console(stderr=True)
+    with stage(errors, GUIDANCE_STAGE):
+        guidance = Guidance.from_scenario(plan)
     mocap = plan.arena.mocap
     with exit_on(OSError, f"{scenario}: arena.mocap: cannot listen on {mocap.local} "
                           f"({describe_stream(mocap.multicast, mocap.group)}): "):
@@ -98,14 +101,14 @@ def fly(
             if not confirmed:
                 fail("not confirmed: nothing took off")
         total = plan.fly.duration_s if duration is None else duration
-        progress = progress_bar("fly", errors)
+        view = FlightView(errors, plan.name, [d.name for d in plan.drones], [len(d.goals or ()) for d in plan.drones],
+                          total)
         with exit_on(Exception, "flight aborted, every drone was sent land: ", code=EXIT_FLIGHT_FAILED,
                      describe=_aborted):
-            with progress:
-                task = progress.add_task(plan.name, total=total)
+            with view:
                 run = run_fly(plan, client, fleet, meshes=scene.meshes, duration_s=duration, dry_run=dry_run,
                               out_dir=out, command_line=shlex.join(sys.argv), preflight_result=pre,
-                              guidance=guidance, on_tick=lambda t: progress.update(task, completed=t))
+                              guidance=guidance, on_event=view.event, on_status=view.status)
     finally:
         if fleet is not None:
             fleet.close()

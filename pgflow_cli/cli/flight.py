@@ -10,6 +10,7 @@ import typer
 
 from pgflow_cli.cli.errors import EXIT_FLIGHT_FAILED, EXIT_OK, exit_on, fail, reason
 from pgflow_cli.cli.outputs import check_outputs, make_parent
+from pgflow_cli.cli.progress import GUIDANCE_STAGE, frame_bar, stage
 from pgflow_cli.cli.render import progress_bar, report_tables, resimulation, sim_timing
 
 
@@ -54,11 +55,14 @@ def sim(
     from pgflow_cli.sim import run_sim
 
     started = time.perf_counter()
+    errors = Console(stderr=True)
     with exit_on(ScenarioError):
-        scene = load_scene(scenario)
-        guidance = Guidance.from_scenario(scene.scenario)
+        with stage(errors, f"meshing {scenario}"):
+            scene = load_scene(scenario)
+        with stage(errors, GUIDANCE_STAGE):
+            guidance = Guidance.from_scenario(scene.scenario)
     total = scene.scenario.sim.duration_s if duration is None else duration
-    progress = progress_bar("sim", Console(stderr=True))
+    progress = progress_bar("sim", errors)
     with exit_on((OSError, LogError), f"{out}: cannot write the log: "):
         with progress:
             task = progress.add_task(scene.scenario.name, total=total)
@@ -124,8 +128,11 @@ def replay(
             plot_flight(flight, meshes, scenario, make_parent(plot))
         console.print(f"written to {plot}", highlight=False)
     if animate is not None:
-        with _writing("--animate", animate):
-            animate_flight(flight, meshes, scenario, make_parent(animate))
+        frames = frame_bar(Console(stderr=True))
+        with _writing("--animate", animate), frames:
+            task = frames.add_task(animate.name, total=None)
+            animate_flight(flight, meshes, scenario, make_parent(animate),
+                           on_frame=lambda done, total: frames.update(task, completed=done, total=total))
         console.print(f"written to {animate}", highlight=False)
     if resimulate:
         if scenario is None:

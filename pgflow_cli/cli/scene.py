@@ -9,6 +9,7 @@ import typer
 
 from pgflow_cli.cli.errors import exit_on
 from pgflow_cli.cli.outputs import check_outputs, make_parent
+from pgflow_cli.cli.progress import stage
 from pgflow_cli.cli.render import scene_summary, scene_tables
 
 
@@ -26,7 +27,7 @@ def check(
 
     from pgflow_cli.scenario import ScenarioError, load_scene
 
-    with exit_on(ScenarioError):
+    with exit_on(ScenarioError), stage(Console(stderr=True), f"meshing {scenario}"):
         scene = load_scene(scenario)
     console = Console()
     console.print(scene_summary(scene.scenario))
