@@ -13,7 +13,6 @@ is a ``.gif`` or an ``.mp4``, and an ``.mp4`` needs ffmpeg on the PATH.
 from __future__ import annotations
 
 import os
-import shutil
 from pathlib import Path
 from typing import Literal
 
@@ -49,6 +48,12 @@ def _folder_problem(folder: Path) -> str | None:
     return None
 
 
+def _ffmpeg_found() -> bool:
+    import shutil   # here, not at the top: `pgflow --help` imports this module
+
+    return shutil.which("ffmpeg") is not None
+
+
 def output_problem(kind: Kind, path: Path) -> str | None:
     """Why ``path`` cannot take this ``kind`` of output, in the user's words; None when it can."""
     if kind == "logs":
@@ -61,7 +66,7 @@ def output_problem(kind: Kind, path: Path) -> str | None:
             return f"matplotlib cannot write {what}; use .png (or {', '.join(s for s in known if s != '.png')})"
     elif suffix not in ANIMATION_SUFFIXES:
         return f"an animation is a .gif or an .mp4 file, not {suffix or 'a file without a suffix'}"
-    elif suffix == ".mp4" and shutil.which("ffmpeg") is None:
+    elif suffix == ".mp4" and not _ffmpeg_found():
         return "MP4 needs ffmpeg, which is not on the PATH; install it or write a .gif"
     if path.is_dir():
         return "is a folder; give a file name"
