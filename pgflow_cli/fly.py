@@ -340,6 +340,8 @@ class SummaryRecorder:
     def _view(self, show: Callable, what) -> None:
         try:
             show(what)
+        except EmergencyStop:   # the second Ctrl-C, raised by its handler wherever the main thread is
+            raise
         except Exception:
             log.exception("the live view of the flight failed; the flight goes on without it")
             self.on_event = self.on_status = None

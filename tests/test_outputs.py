@@ -167,3 +167,14 @@ def test_a_view_that_fails_is_switched_off_and_the_log_goes_on():
         recorder.write_tick(tick(k))
         recorder.write_events([Event(k / 40, k, "goal_reached", ("red",), "")])
     assert writer.ticks == 3 and len(writer.events) == 3 and recorder.on_status is None
+
+
+def test_an_emergency_stop_raised_inside_the_view_is_not_swallowed():
+    from pgflow_cli.safety import EmergencyStop
+
+    def interrupted(_):
+        raise EmergencyStop("SIGINT received twice: emergency sent to every drone")
+
+    recorder = SummaryRecorder(Writer(), on_event=interrupted)
+    with pytest.raises(EmergencyStop):
+        recorder.write_events([Event(0.0, 0, "takeoff", ("red",), "")])
