@@ -12,6 +12,7 @@ from __future__ import annotations
 import difflib
 import functools
 import re
+import stat
 import types
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +32,18 @@ Problem = tuple[Loc, str]
 """Where something is wrong (or risky) and what."""
 
 _DISCRIMINATORS = ("shape", "kind")  # the keys that pick a building's or target's model
+
+# Limits on what a scenario file may hold, checked before anything walks it (the shipped files are
+# under 4 KiB and nest 5 levels).  MAX_YAML_NODES: no more values, aliases expanded, than a 1 MiB file
+# without aliases could spell out, so an alias bomb is refused at once.
+MAX_SCENARIO_BYTES = 1 << 20   # checked before the file is read
+MAX_YAML_DEPTH = 64            # lists and mappings nested, aliases followed
+MAX_YAML_NODES = 1_000_000     # values once aliases are expanded
+MAX_NUMBER_CHARS = 400         # digits of a whole number (Python reads no more than 4300)
+MAX_MESSAGE_CHARS = 400        # an error or warning line: a huge value never floods the terminal
+
+_NON_PRINTABLE = re.compile("[^\t\n\r\x20-\x7e\x85\xa0-\ud7ff\ue000-\ufffd\U00010000-\U0010ffff]")
+_SURROGATE = re.compile("[\ud800-\udfff]")
 
 
 class ScenarioError(ValueError):
@@ -59,7 +72,8 @@ class ScenarioWarning:
 
 def _located(path: Path, line: int | None, key: str, message: str) -> str:
     where = f"{path}:{line}" if line is not None else f"{path}"
-    return f"{where}: {key}: {message}" if key else f"{where}: {message}"
+    text = f"{where}: {key}: {message}" if key else f"{where}: {message}"
+    return text if len(text) <= MAX_MESSAGE_CHARS else text[:MAX_MESSAGE_CHARS - 3] + "..."
 
 
 def key_path(parts: Iterable[str | int]) -> str:
@@ -75,11 +89,22 @@ YAML 1.1 reads them as text unless they have a dot and a signed exponent (``1.0e
 
 @functools.cache
 def yaml_loader() -> type:
-    """The YAML loader of scenario files: PyYAML's safe loader, reading every :data:`YAML12_EXPONENT_FLOAT` as a number."""
+    """The YAML loader of scenario files: PyYAML's safe loader, reading every :data:`YAML12_EXPONENT_FLOAT` as a number
+    and refusing to nest deeper than :data:`MAX_YAML_DEPTH` (its composer recurses once per level)."""
     import yaml
 
     class ScenarioLoader(yaml.SafeLoader):
-        pass
+        depth = 0
+
+        def compose_node(self, parent: yaml.Node | None, index: Any) -> yaml.Node:
+            if self.depth >= MAX_YAML_DEPTH:
+                raise yaml.composer.ComposerError(None, None, f"nested deeper than {MAX_YAML_DEPTH} levels",
+                                                  self.peek_event().start_mark)
+            self.depth += 1
+            try:
+                return super().compose_node(parent, index)
+            finally:
+                self.depth -= 1
 
     ScenarioLoader.add_implicit_resolver("tag:yaml.org,2002:float", YAML12_EXPONENT_FLOAT, list("-+.0123456789"))
     return ScenarioLoader
@@ -94,6 +119,81 @@ def _tab_problem(text: str, mark: yaml.Mark) -> str:
     return f"a tab (column {mark.column + 1}) cannot separate YAML values here; use spaces"
 
 
+def _read_text(path: Path) -> str:
+    """The file's text: a regular file of at most :data:`MAX_SCENARIO_BYTES`, UTF-8, no control characters."""
+    try:
+        info = path.stat()
+        if stat.S_ISDIR(info.st_mode):
+            raise IsADirectoryError(21, "Is a directory")  # the one line it always gave
+        elif not stat.S_ISREG(info.st_mode):
+            raise ScenarioError(f"{path}: not a regular file (a scenario is a YAML file)", path=path)
+        with path.open("rb") as file:
+            raw = file.read(MAX_SCENARIO_BYTES + 1)
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read: {exc.strerror or exc}", path=path) from None
+    if max(info.st_size, len(raw)) > MAX_SCENARIO_BYTES:
+        size = f"{info.st_size:,} bytes" if info.st_size > MAX_SCENARIO_BYTES else "larger"
+        raise ScenarioError(f"{path}: {size}, over the 1 MiB limit of a scenario file", path=path)
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{path}: not UTF-8 text (byte {exc.start})", path=path) from None
+    text = text.replace("\r\n", "\n").replace("\r", "\n")  # universal newlines, as read_text reads
+    bad = _NON_PRINTABLE.search(text)
+    if bad is not None:
+        line = text.count("\n", 0, bad.start()) + 1
+        column = bad.start() - (text.rfind("\n", 0, bad.start()) + 1) + 1
+        message = f"control character U+{ord(bad.group()):04X} (column {column}); a scenario is plain text"
+        raise ScenarioError(_located(path, line, "", message), path=path, line=line)
+    return text
+
+
+def _refuse_expansion(path: Path, root: yaml.Node) -> None:
+    """Refuse recursive aliases, nesting past :data:`MAX_YAML_DEPTH` and more than :data:`MAX_YAML_NODES`
+    values once aliases are expanded, and lone surrogates (``"\\uD800"``) in text; each node is visited once."""
+    import yaml
+
+    measured: dict[int, tuple[int, int]] = {}   # id(node) -> (values it expands to, levels below it)
+    open_nodes: set[int] = set()
+
+    def refuse(node: yaml.Node, loc: Loc, message: str) -> None:
+        line = node.start_mark.line + 1
+        raise ScenarioError(_located(path, line, key_path(loc), message), path=path, key=key_path(loc), line=line)
+
+    def visit(node: yaml.Node, loc: Loc) -> tuple[int, int]:
+        if id(node) in open_nodes:
+            refuse(node, loc, "a recursive alias (an anchor used inside itself) cannot be read")
+        if id(node) not in measured:
+            if isinstance(node, yaml.ScalarNode) and _SURROGATE.search(node.value):
+                refuse(node, loc, "text with a lone surrogate (like \"\\uD800\") is not valid Unicode")
+            if node.tag == "tag:yaml.org,2002:int" and len(node.value) > MAX_NUMBER_CHARS:
+                refuse(node, loc, f"a number of {len(node.value):,} characters is out of range")
+            if isinstance(node, yaml.MappingNode):
+                children = [(child, (*loc, key.value if isinstance(key, yaml.ScalarNode) else "?"))
+                            for key, value in node.value for child in (key, value)]
+            elif isinstance(node, yaml.SequenceNode):
+                children = [(child, (*loc, index)) for index, child in enumerate(node.value)]
+            else:
+                children = []
+            if children and len(loc) + 1 >= MAX_YAML_DEPTH:
+                refuse(node, loc, f"nested deeper than {MAX_YAML_DEPTH} levels (aliases followed)")
+            open_nodes.add(id(node))
+            count, height = 1, 0
+            for child, child_loc in children:
+                child_count, child_height = visit(child, child_loc)
+                count, height = count + child_count, max(height, child_height + 1)
+            open_nodes.discard(id(node))
+            if count > MAX_YAML_NODES:
+                refuse(node, loc, f"its aliases expand to {count:,} values, over the limit of {MAX_YAML_NODES:,}")
+            measured[id(node)] = count, height
+        count, height = measured[id(node)]
+        if len(loc) + height >= MAX_YAML_DEPTH:
+            refuse(node, loc, f"nested deeper than {MAX_YAML_DEPTH} levels (aliases followed)")
+        return count, height
+
+    visit(root, ())
+
+
 class Source:
     """A scenario file's text as data plus its YAML node tree, to put line numbers on key paths."""
 
@@ -106,15 +206,13 @@ class Source:
     def read(cls, path: Path) -> Source:
         import yaml
 
+        text = _read_text(path)
+        loader = None
         try:
-            text = path.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ScenarioError(f"{path}: cannot read: {exc.strerror or exc}", path=path) from None
-        except UnicodeDecodeError as exc:
-            raise ScenarioError(f"{path}: not UTF-8 text (byte {exc.start})", path=path) from None
-        loader = yaml_loader()(text)
-        try:
+            loader = yaml_loader()(text)
             root = loader.get_single_node()
+            if root is not None:
+                _refuse_expansion(path, root)
             data = loader.construct_document(root) if root is not None else None
         except yaml.MarkedYAMLError as exc:
             mark = exc.problem_mark or exc.context_mark
@@ -128,7 +226,8 @@ class Source:
         except yaml.YAMLError as exc:
             raise ScenarioError(f"{path}: invalid YAML: {exc}", path=path) from None
         finally:
-            loader.dispose()
+            if loader is not None:
+                loader.dispose()
         if not isinstance(data, dict):
             line = root.start_mark.line + 1 if root is not None else 1
             got = "an empty file" if data is None else f"{show(data)}"
@@ -187,9 +286,13 @@ class Source:
 
     # -- the checks
 
-    def _refuse_duplicate_keys(self, node: yaml.Node, loc: Loc) -> None:
+    def _refuse_duplicate_keys(self, node: yaml.Node, loc: Loc, visited: set[int] | None = None) -> None:
+        """Each node once (an aliased one at its first key path); :func:`_refuse_expansion` bounded the depth."""
         import yaml
 
+        if id(node) in (visited := set() if visited is None else visited):
+            return
+        visited.add(id(node))
         if isinstance(node, yaml.MappingNode):
             seen: dict[str, int] = {}
             for key_node, value_node in node.value:
@@ -200,10 +303,10 @@ class Source:
                     raise ScenarioError(_located(self.path, line, key_path((*loc, key)), message),
                                         path=self.path, key=key_path((*loc, key)), line=line)
                 seen[key] = key_node.start_mark.line + 1
-                self._refuse_duplicate_keys(value_node, (*loc, key))
+                self._refuse_duplicate_keys(value_node, (*loc, key), visited)
         elif isinstance(node, yaml.SequenceNode):
             for index, item in enumerate(node.value):
-                self._refuse_duplicate_keys(item, (*loc, index))
+                self._refuse_duplicate_keys(item, (*loc, index), visited)
 
     def validate(self) -> Scenario:
         """The typed scenario; raises for the first schema problem (the models' own rules included)."""
@@ -304,6 +407,9 @@ def format_point(point: Iterable[float]) -> str:
     return "(" + ", ".join(f"{value:g}" for value in point) + ")"
 
 
+SHOW_CHARS = 60   # how much of a value a message shows; show() renders no more than a few times this
+
+
 def show(value: Any) -> str:
     """A short YAML-like rendering of a value for messages."""
     if value is None:
@@ -313,14 +419,15 @@ def show(value: Any) -> str:
     if isinstance(value, float):
         return f"{value:g}"
     if isinstance(value, (list, tuple)):
-        text = "[" + ", ".join(show(item) for item in value) + "]"
+        text = "[" + ", ".join(show(item) for item in value[:SHOW_CHARS // 2]) + "]"
     elif isinstance(value, dict):
-        text = "{" + ", ".join(f"{key}: {show(item)}" for key, item in value.items()) + "}"
+        items = list(value.items())[:SHOW_CHARS // 2]
+        text = "{" + ", ".join(f"{str(key)[:SHOW_CHARS]}: {show(item)}" for key, item in items) + "}"
     elif isinstance(value, str):
-        text = repr(value)
+        text = repr(value[:SHOW_CHARS])
     else:
         text = str(value)
-    limit = 60  # keep the message on one readable line
+    limit = SHOW_CHARS  # keep the message on one readable line
     return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
@@ -362,6 +469,8 @@ def _pydantic_problem(error: dict) -> Problem:
         if loc and isinstance(loc[-1], int):
             return loc[:-1], f"expected {_fixed_length(loc[:-1]) or 'more'} values, got {len(got)}: {show(got)}"
         return loc, "required key missing"
+    if kind == "string_too_long" or (kind == "too_long" and isinstance(got, str)):
+        return loc, f"must be at most {ctx.get('max_length')} characters, got {len(got)}: {show(got)}"
     if kind in ("too_short", "too_long"):
         fixed = _fixed_length(loc)
         count = ctx.get("actual_length")

@@ -38,17 +38,26 @@ ANGLE_LIMIT_DEG = 360.0
 Angle = Annotated[Number, Field(ge=-ANGLE_LIMIT_DEG, le=ANGLE_LIMIT_DEG)]
 
 
+NAME_MAX_CHARS = 64
+"""The longest name (scenario, building, drone, target): names label log folders, tables and plots."""
+
+
+def _brief(value: str) -> str:
+    """``repr(value)``, cut to a readable length for a message."""
+    return repr(value) if len(value) <= 40 else repr(value[:40]) + "..."
+
+
 def _ipv4(address: str) -> str:
     try:
         ipaddress.IPv4Address(address)
     except ValueError:
-        raise ValueError(f"expected an IPv4 address like 192.168.1.61, got {address!r}") from None
+        raise ValueError(f"expected an IPv4 address like 192.168.1.61, got {_brief(address)}") from None
     return address
 
 
 def _multicast_ipv4(address: str) -> str:
     if not ipaddress.IPv4Address(_ipv4(address)).is_multicast:
-        raise ValueError(f"expected a multicast IPv4 address (224.0.0.0 to 239.255.255.255), got {address!r}")
+        raise ValueError(f"expected a multicast IPv4 address (224.0.0.0 to 239.255.255.255), got {_brief(address)}")
     return address
 
 
@@ -56,13 +65,13 @@ def _plain_name(name: str) -> str:
     if not name.strip():
         raise ValueError("must not be empty")
     if any(c in name for c in "/\\") or any(ord(c) < 32 for c in name):
-        raise ValueError(f"must not contain '/', '\\' or control characters (it names log files), got {name!r}")
+        raise ValueError(f"must not contain '/', '\\' or control characters (it names log files), got {_brief(name)}")
     return name
 
 
 IPv4 = Annotated[str, AfterValidator(_ipv4), Field(json_schema_extra={"format": "ipv4"})]
 MulticastIPv4 = Annotated[str, AfterValidator(_multicast_ipv4), Field(json_schema_extra={"format": "ipv4"})]
-Name = Annotated[str, AfterValidator(_plain_name), Field(min_length=1)]
+Name = Annotated[str, AfterValidator(_plain_name), Field(min_length=1, max_length=NAME_MAX_CHARS)]
 
 
 class _Model(BaseModel):
@@ -269,7 +278,8 @@ class Drone(_Model):
     name: Name = Field(description="unique drone name")
     start: Point = Field(description="position where guidance takes over (after take-off), m")
     goals: tuple[Point, ...] | None = Field(None, min_length=1, description="goals visited in order, m")
-    follow: str | None = Field(None, description="name of a target to follow instead of goals")
+    follow: str | None = Field(None, max_length=NAME_MAX_CHARS,
+                               description="name of a target to follow instead of goals")
     radius: PositiveFloat = Field(0.15, description="collision radius, m (a Tello with guards)")
     tello: TelloLink | None = Field(None, description="the real drone, for fly")
     rigid_body: Annotated[int, Field(ge=0), BeforeValidator(_whole)] | None = Field(None, description="Motive rigid-body id")
