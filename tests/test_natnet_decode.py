@@ -1,8 +1,7 @@
 """NatNet decoder/encoder: real Motive 2.1 / NatNet 3.0 packets, 4.x round trips, fuzzing.
 
-The captured packets live in ../shared/fixtures/natnet (BSD-3, see the licence
-file there); they are read in place, never copied.  PGFLOW_FIXTURES may point
-at the fixtures folder (or at its natnet/ folder) instead.
+The captured packets are vendored in tests/fixtures/natnet (BSD-3, the licence
+beside them), so these tests run in every clone: a missing file fails them.
 """
 
 from __future__ import annotations
@@ -10,7 +9,10 @@ from __future__ import annotations
 import json
 import math
 import re
+import shutil
 import struct
+import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,7 +20,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from natnet_fixtures import fixtures_dir
+import natnet_fixtures
+from natnet_fixtures import fixtures_dir, missing_files
 from pgflow_cli.natnet import (
     AnalogData, Asset, AssetDescription, CameraDescription, ConnectRequest, DeviceDescription, EchoRequest,
     EchoResponse, ForcePlateDescription, FrameOfData, LabeledMarker, MarkerDescription, MarkerSet,
@@ -30,12 +33,9 @@ from pgflow_cli.natnet import (
 )
 
 
-FIXTURES = fixtures_dir()
-SINGLE = FIXTURES / "v3-motive-2.1"
-STREAM = FIXTURES / "v3-motive-2.1-stream"
-needs_fixtures = pytest.mark.skipif(
-    not SINGLE.is_dir() or not STREAM.is_dir(),
-    reason=f"NatNet capture fixtures not found at {FIXTURES} (set PGFLOW_FIXTURES to the fixtures folder)")
+FIXTURES = natnet_fixtures.FIXTURES
+SINGLE = FIXTURES / natnet_fixtures.SINGLE
+STREAM = FIXTURES / natnet_fixtures.STREAM
 
 V30, V40, V41, V42 = (3, 0), (4, 0), (4, 1), (4, 2)
 
@@ -45,7 +45,7 @@ def _packet(name: str) -> bytes:
 
 
 def _stream_packets() -> list[bytes]:
-    return [(STREAM / f"{i:04d}.bin").read_bytes() for i in range(len(list(STREAM.glob("*.bin"))))]
+    return [(STREAM / f"{i:04d}.bin").read_bytes() for i in range(natnet_fixtures.STREAM_PACKETS)]
 
 
 def _f32_bits(values) -> np.ndarray:
@@ -53,13 +53,40 @@ def _f32_bits(values) -> np.ndarray:
 
 
 def _sample_client_text() -> str:
-    return (SINGLE / "SampleClient_output.txt").read_text()
+    return (FIXTURES / natnet_fixtures.SAMPLE_CLIENT).read_text()
+
+
+# ----------------------------------------------------------------------------- the vendored captures
+
+
+def test_the_captures_the_tests_read_ship_in_the_repository_with_their_licence():
+    root = Path(__file__).resolve().parents[1]
+    assert FIXTURES.is_relative_to(root / "tests")
+    assert missing_files() == []
+    on_disk = {p.relative_to(FIXTURES).as_posix() for p in FIXTURES.rglob("*") if p.is_file()}
+    assert on_disk == set(natnet_fixtures.needed_files())          # nothing the tests do not read
+    assert sum((FIXTURES / name).stat().st_size for name in on_disk) < 400_000
+    licence = (FIXTURES / natnet_fixtures.LICENCE).read_text()
+    assert licence.startswith("BSD 3-Clause License") and "Copyright (c) 2017, Matthew Edwards" in licence
+    if (root / ".git").exists():                                   # a clone gets them only if git tracks them
+        tracked = subprocess.run(["git", "ls-files", "--", "tests/fixtures/natnet"], cwd=root, capture_output=True,
+                                 text=True, check=True).stdout.split()
+        assert {Path(t).relative_to("tests/fixtures/natnet").as_posix() for t in tracked} == on_disk
+
+
+def test_a_missing_capture_is_a_failure_that_names_it(tmp_path):
+    shutil.copytree(FIXTURES, tmp_path / "natnet")
+    assert fixtures_dir(tmp_path / "natnet") == tmp_path / "natnet"
+    (tmp_path / "natnet" / natnet_fixtures.STREAM / "0100.bin").unlink()
+    with pytest.raises(FileNotFoundError, match=r"missing under .*: v3-motive-2.1-stream/0100\.bin$"):
+        fixtures_dir(tmp_path / "natnet")
+    with pytest.raises(FileNotFoundError, match=r"LICENSE-python_natnet, README.md, .* and 528 more$"):
+        fixtures_dir(tmp_path / "nowhere")
 
 
 # ----------------------------------------------------------------------------- real packets vs SampleClient
 
 
-@needs_fixtures
 def test_server_info_matches_vendor_sample_client():
     info = decode_message(_packet("serverinfo_packet_v3.bin"))
     text = _sample_client_text()
@@ -82,7 +109,6 @@ def _first_frame_block(text: str) -> list[str]:
     return lines[start:end + 1]
 
 
-@needs_fixtures
 def test_first_frame_matches_vendor_sample_client():
     frame = decode_message(_packet("mocapframe_packet_v3.bin"), V30)
     info = decode_message(_packet("serverinfo_packet_v3.bin"))
@@ -124,7 +150,6 @@ def test_first_frame_matches_vendor_sample_client():
     assert "Device [Count=0]" in block and not frame.devices
 
 
-@needs_fixtures
 def test_model_definitions_match_vendor_sample_client():
     model = decode_message(_packet("modeldef_packet_v3.bin"), V30)
     lines = _sample_client_text().splitlines()
@@ -150,7 +175,6 @@ def test_model_definitions_match_vendor_sample_client():
     assert model.rigid_body_names() == {2: "RaceQuad"}
 
 
-@needs_fixtures
 def test_occluded_marker_frame_matches_hand_decoded_hex():
     frame = decode_message(_packet("mocapframe_packet_occluded_v3.bin"), V30)
     assert frame.frame_number == 0x041ACF
@@ -170,7 +194,6 @@ def test_occluded_marker_frame_matches_hand_decoded_hex():
     assert f"{frame.timestamp:.1f}" == "8966.9"
 
 
-@needs_fixtures
 def test_other_captured_messages():
     connect = decode_message(_packet("connect_packet_v3.bin"))
     discovery = decode_message(_packet("discovery_packet_v3.bin"))
@@ -181,7 +204,6 @@ def test_other_captured_messages():
     assert decode_message(_packet("requestmodeldef_packet_v3.bin")) == RawMessage(MessageId.REQUEST_MODELDEF, b"")
 
 
-@needs_fixtures
 def test_all_518_stream_frames_match_reference_bit_for_bit():
     expected = json.loads((STREAM / "expected_rigid_bodies.json").read_text())
     packets = _stream_packets()
@@ -197,7 +219,6 @@ def test_all_518_stream_frames_match_reference_bit_for_bit():
         assert np.array_equal(_f32_bits(got), _f32_bits(want))
 
 
-@needs_fixtures
 def test_reencoding_captured_packets_is_byte_identical():
     frames = [*_stream_packets(), _packet("mocapframe_packet_v3.bin"), _packet("mocapframe_packet_occluded_v3.bin")]
     for packet in frames:
@@ -216,7 +237,6 @@ def test_reencoding_captured_packets_is_byte_identical():
     assert decode_message(reencoded) == info and len(reencoded) == len(_packet("serverinfo_packet_v3.bin"))
 
 
-@needs_fixtures
 def test_real_rigid_bodies_survive_a_41_round_trip():
     for packet in _stream_packets()[::37]:
         real = decode_message(packet, V30)
@@ -456,9 +476,8 @@ def _real_and_synthetic_packets() -> list[tuple[bytes, tuple[int, int]]]:
                    RigidBodyDescription("red", 1, marker_positions=((0.0, 0.125, 0.0),), marker_labels=(0,),
                                         marker_names=("m1",)),
                    MarkerSetDescription("red", ("m1",)))), V41), V41)]
-    if SINGLE.is_dir():
-        packets += [(_packet(name), V30) for name in ("mocapframe_packet_v3.bin", "mocapframe_packet_occluded_v3.bin",
-                                                      "modeldef_packet_v3.bin", "serverinfo_packet_v3.bin")]
+    packets += [(_packet(name), V30) for name in ("mocapframe_packet_v3.bin", "mocapframe_packet_occluded_v3.bin",
+                                                  "modeldef_packet_v3.bin", "serverinfo_packet_v3.bin")]
     return packets
 
 

@@ -203,8 +203,6 @@ def test_bad_packets_are_counted_and_the_receiver_survives():
 def test_client_decodes_captured_motive_packets_over_udp():
     fixtures = fixtures_dir()
     single, stream = fixtures / "v3-motive-2.1", fixtures / "v3-motive-2.1-stream"
-    if not single.is_dir() or not stream.is_dir():
-        pytest.skip(f"NatNet capture fixtures not found at {fixtures}")
     frames = [(stream / f"{i:04d}.bin").read_bytes() for i in range(0, 518, 7)]
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as motive:
         motive.bind((SERVER, 0))
