@@ -130,6 +130,7 @@ def report_numbers(label: str, folder: Path, wall_s: float) -> None:
 
 # ------------------------------------------------------------------- success
 
+@pytest.mark.xdist_group("loopback-twin")   # the twin's own addresses: under xdist it flies beside the others
 def test_shipped_twin_full_rehearsal_arena_cli_and_fly_cli(tmp_path):
     """`pgflow arena twin` + `pgflow fly twin --yes`: both drones fly out and back and land; the log replays."""
     scenario = load_scenario(TWIN)
