@@ -15,6 +15,7 @@ import pytest
 FIRST = ("loopback-twin", "test_fly_e2e.py", "test_sim_scenarios.py")
 
 
+@pytest.hookimpl(optionalhook=True)        # a hook of pytest-xdist's: without it, never called
 def pytest_xdist_auto_num_workers(config: pytest.Config) -> int | None:
     """``-n auto``: one worker per core the process may use, and one more, as the e2e flights mostly wait on
     the wall clock (on 2 cores 3 workers take about 2 minutes, 2 workers nearly 3); PYTEST_XDIST_AUTO_NUM_WORKERS

@@ -3,6 +3,8 @@
 loopback address."""
 
 import re
+import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
@@ -47,6 +49,13 @@ def test_the_readme_command_runs_whole_files_on_xdist_workers_from_the_test_extr
     assert "-n" in command and command[command.index("--dist") + 1] == "loadgroup"
     extra = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]["test"]
     assert [r for r in extra if re.match(r"pytest-xdist\b", r)]
+
+
+def test_the_suite_still_runs_without_pytest_xdist():
+    # a venv installed before xdist joined the test extra, or `-p no:xdist`: conftest's xdist hooks stay optional
+    done = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:xdist", "-p", "no:cacheprovider", "-q",
+                           "tests/test_logs.py"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr
 
 
 def test_a_group_of_tests_never_spans_two_files_and_only_the_twin_rehearsal_leaves_its_file(request):
