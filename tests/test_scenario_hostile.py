@@ -148,7 +148,7 @@ def test_names_are_capped(tmp_path, old, key, line):
     path = _file(tmp_path, GOOD.replace(old, old.split(":")[0] + ": " + "x" * 900_000, 1))
     message = _check(path)
     assert message.startswith(f"{path}:{line}: {key}: must be at most {NAME_MAX_CHARS} characters, got 900000: 'xxx")
-    assert len(message) < 200
+    assert len(message) - len(str(path)) < 150       # the value is cut short; the path is the test's own
 
 
 def test_a_name_at_the_cap_loads(tmp_path):
