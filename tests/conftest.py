@@ -28,12 +28,16 @@ def pytest_xdist_auto_num_workers(config: pytest.Config) -> int | None:
 
 def pytest_configure(config: pytest.Config) -> None:
     """Under pytest-xdist, in the controller: keep the order of the groups as collected (xdist would sort
-    them by their number of tests), and compile numba's kernels (or load them from its cache) once before
-    the workers start: on a fresh install they would all compile at once and race to write the same cache
-    files (beside pgflow_cli/flow/compiled.py); afterwards each worker only loads them."""
+    them by their number of tests), one BLAS thread per process, and compile numba's kernels (or load them
+    from its cache) once before the workers start: on a fresh install they would all compile at once and
+    race to write the same cache files (beside pgflow_cli/flow/compiled.py); then each worker only loads them."""
     if hasattr(config, "workerinput") or not getattr(config.option, "numprocesses", None):
         return
     config.option.loadscopereorder = False
+    # a worker per core already: BLAS threads of each would only contend (OpenBLAS spins while it waits,
+    # half again the CPU time for the same tests); the workers and the CLI runs they start inherit this
+    for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(name, "1")
     from pgflow_cli.flow.jit import compiled_kernels
 
     compiled_kernels()
