@@ -150,7 +150,8 @@ def _read_text(path: Path) -> str:
 
 def _refuse_expansion(path: Path, root: yaml.Node) -> None:
     """Refuse recursive aliases, nesting past :data:`MAX_YAML_DEPTH` and more than :data:`MAX_YAML_NODES`
-    values once aliases are expanded, and lone surrogates (``"\\uD800"``) in text; each node is visited once."""
+    values once aliases are expanded, duplicate keys, and lone surrogates (``"\\uD800"``) in text; each node
+    is visited once (an aliased one at its first key path)."""
     import yaml
 
     measured: dict[int, tuple[int, int]] = {}   # id(node) -> (values it expands to, levels below it)
@@ -169,6 +170,12 @@ def _refuse_expansion(path: Path, root: yaml.Node) -> None:
             if node.tag == "tag:yaml.org,2002:int" and len(node.value) > MAX_NUMBER_CHARS:
                 refuse(node, loc, f"a number of {len(node.value):,} characters is out of range")
             if isinstance(node, yaml.MappingNode):
+                seen: dict[str, int] = {}             # key -> the line it was first given on
+                for key in (key for key, _ in node.value if isinstance(key, yaml.ScalarNode)):
+                    if key.value in seen and key.value != "<<":
+                        refuse(key, (*loc, key.value), f"duplicate key {key.value!r} (first given on line "
+                                                       f"{seen[key.value]})")
+                    seen[key.value] = key.start_mark.line + 1
                 children = [(child, (*loc, key.value if isinstance(key, yaml.ScalarNode) else "?"))
                             for key, value in node.value for child in (key, value)]
             elif isinstance(node, yaml.SequenceNode):
@@ -233,12 +240,9 @@ class Source:
             got = "an empty file" if data is None else f"{show(data)}"
             raise ScenarioError(_located(path, line, "", f"expected a mapping with name, arena and drones, got {got}"),
                                 path=path, line=line)
-        source = cls(path, root, data)
-        source._refuse_duplicate_keys(root, ())
-        return source
+        return cls(path, root, data)
 
     # -- locating
-
     def where(self, loc: Loc) -> tuple[str, int]:
         """Key path text and 1-based line of ``loc`` (a pydantic loc or a plain key path).
 
@@ -285,28 +289,6 @@ class Source:
             raise self.error(loc, message)
 
     # -- the checks
-
-    def _refuse_duplicate_keys(self, node: yaml.Node, loc: Loc, visited: set[int] | None = None) -> None:
-        """Each node once (an aliased one at its first key path); :func:`_refuse_expansion` bounded the depth."""
-        import yaml
-
-        if id(node) in (visited := set() if visited is None else visited):
-            return
-        visited.add(id(node))
-        if isinstance(node, yaml.MappingNode):
-            seen: dict[str, int] = {}
-            for key_node, value_node in node.value:
-                key = key_node.value
-                if key in seen and key != "<<":
-                    line = key_node.start_mark.line + 1
-                    message = f"duplicate key {key!r} (first given on line {seen[key]})"
-                    raise ScenarioError(_located(self.path, line, key_path((*loc, key)), message),
-                                        path=self.path, key=key_path((*loc, key)), line=line)
-                seen[key] = key_node.start_mark.line + 1
-                self._refuse_duplicate_keys(value_node, (*loc, key), visited)
-        elif isinstance(node, yaml.SequenceNode):
-            for index, item in enumerate(node.value):
-                self._refuse_duplicate_keys(item, (*loc, index), visited)
 
     def validate(self) -> Scenario:
         """The typed scenario; raises for the first schema problem (the models' own rules included)."""
