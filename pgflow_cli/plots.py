@@ -48,6 +48,7 @@ LABEL_STEP_PT = 9          # labels sharing a position stack this far apart
 ANIMATION_FPS = 10           # frames per second of flight shown, and played
 ANIMATION_MAX_FRAMES = 300   # longer flights are sampled more sparsely (a GIF stays a few MB)
 ANIMATION_DPI = 80
+ANIMATION_SUFFIXES = (".gif", ".mp4")   # GIF by Pillow, MP4 by ffmpeg
 PLOT_DPI = 120
 
 
@@ -334,7 +335,7 @@ def animate_flight(flight: FlightLog, meshes: Sequence[MeshRecord], scenario: Sc
 
     path = Path(path)
     suffix = path.suffix.lower()
-    if suffix not in (".gif", ".mp4"):
+    if suffix not in ANIMATION_SUFFIXES:
         raise ValueError(f"{path}: the animation must be a .gif or an .mp4 file")
     ffmpeg = shutil.which("ffmpeg") if suffix == ".mp4" else None
     if suffix == ".mp4" and ffmpeg is None:

@@ -21,7 +21,12 @@ from pgflow_cli.cli.errors import fail
 #: What an output is: a figure (matplotlib), an animation (GIF, or MP4 through ffmpeg), or a folder of log folders.
 Kind = Literal["plot", "animation", "logs"]
 
-ANIMATION_SUFFIXES = (".gif", ".mp4")
+
+def animation_suffixes() -> tuple[str, ...]:
+    """The animation files :func:`pgflow_cli.plots.animate_flight` writes (``.gif``, ``.mp4``)."""
+    from pgflow_cli.plots import ANIMATION_SUFFIXES
+
+    return ANIMATION_SUFFIXES
 
 
 def plot_suffixes() -> tuple[str, ...]:
@@ -64,7 +69,7 @@ def output_problem(kind: Kind, path: Path) -> str | None:
         if suffix not in known:
             what = f"a {suffix} file" if suffix else "a file without a suffix"
             return f"matplotlib cannot write {what}; use .png (or {', '.join(s for s in known if s != '.png')})"
-    elif suffix not in ANIMATION_SUFFIXES:
+    elif suffix not in animation_suffixes():
         return f"an animation is a .gif or an .mp4 file, not {suffix or 'a file without a suffix'}"
     elif suffix == ".mp4" and not _ffmpeg_found():
         return "MP4 needs ffmpeg, which is not on the PATH; install it or write a .gif"
