@@ -18,18 +18,18 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
+from pgflow_cli.geometry.shapes import shape_of
+
 if TYPE_CHECKING:
     import trimesh
 
     from pgflow_cli.scenario.models import Scenario
 
 UP = np.array([0.0, 0.0, 1.0])
-OPENING_SHAPES = ("gate", "tunnel", "torus")
 MAX_VIEWS = 4                 # the top view and up to three side views: more would not read
 SAME_DIRECTION_COS = 0.999    # passages within ~2.5 degrees share one view
 VERTICAL_SIN = 1e-6           # a passage this close to vertical is seen in the top view
 FEATURE_EDGE_RAD = np.radians(80.0)   # creases sharper than this are outlined (a box's 90 degree edges)
-THROAT_POINTS = 64            # points on the drawn hole of a torus
 _COMPASS = {(0, 1): "from the south", (0, -1): "from the north", (1, 0): "from the west", (-1, 0): "from the east"}
 _AXIS_NAMES = ("x east [m]", "y north [m]", "z up [m]")
 
@@ -96,14 +96,9 @@ def _yaw(yaw_deg: float) -> np.ndarray:
 
 
 def passage_direction(building) -> np.ndarray | None:
-    """Unit world direction of a gate's, tunnel's or torus's passage (x before yaw; a torus: its axis), else None."""
-    if building.shape in ("gate", "tunnel"):
-        local = np.array([1.0, 0.0, 0.0])
-    elif building.shape == "torus":
-        local = np.asarray(building.axis, dtype=float) / np.linalg.norm(building.axis)
-    else:
-        return None
-    return _yaw(building.yaw_deg) @ local
+    """Unit world direction of a building's passage (a gate's, tunnel's or torus's), else None."""
+    passage = shape_of(building).passage(building)
+    return None if passage is None else _yaw(building.yaw_deg) @ passage[0]
 
 
 def scene_views(scenario: Scenario | None) -> list[View]:
@@ -154,34 +149,14 @@ def outline_edges(mesh: trimesh.Trimesh, view: View) -> np.ndarray:
     return np.asarray(mesh.vertices)[np.asarray(mesh.face_adjacency_edges)[keep]]
 
 
-def _rectangle_passage(center: np.ndarray, yaw_deg: float, length: float, width: float,
-                       height: float) -> list[np.ndarray]:
-    """The wireframe of a ``width`` x ``height`` passage from the ground, ``length`` along x before yaw."""
-    ends = []
-    for x in (-length / 2, length / 2):
-        ends.append(np.array([[x, -width / 2, 0.0], [x, -width / 2, height], [x, width / 2, height],
-                              [x, width / 2, 0.0], [x, -width / 2, 0.0]]))
-    rungs = [np.stack([ends[0][k], ends[1][k]]) for k in range(4)]
-    rotation = _yaw(yaw_deg)
-    return [line @ rotation.T + center for line in (*ends, *rungs)]
-
-
 def opening_outlines(scenario: Scenario | None) -> list[np.ndarray]:
     """Polylines (p, 3) of every opening, world ENU: a passage's two ends and its corner lines, a torus's hole."""
     lines: list[np.ndarray] = []
     for b in scenario.buildings if scenario is not None else ():
-        center = np.asarray(b.center, dtype=float)
-        if b.shape == "gate":
-            lines += _rectangle_passage(center, b.yaw_deg, b.depth, b.width, b.height)
-        elif b.shape == "tunnel":
-            lines += _rectangle_passage(center, b.yaw_deg, b.size[0], *b.opening)
-        elif b.shape == "torus":
-            axis = passage_direction(b)
-            u = np.cross(axis, UP if abs(axis[2]) < 0.9 else [1.0, 0.0, 0.0])
-            u /= np.linalg.norm(u)
-            v = np.cross(axis, u)
-            angle = np.linspace(0.0, 2.0 * np.pi, THROAT_POINTS + 1)[:, None]
-            lines.append(center + (b.major_radius - b.minor_radius) * (np.cos(angle) * u + np.sin(angle) * v))
+        passage = shape_of(b).passage(b)
+        if passage is not None:
+            rotation, center = _yaw(b.yaw_deg), np.asarray(b.center, dtype=float)
+            lines += [line @ rotation.T + center for line in passage[1]]
     return lines
 
 

@@ -1,7 +1,7 @@
 """Buildings -> watertight triangle meshes in world ENU metres, and distances to them.
 
 - :mod:`~pgflow_cli.geometry.shapes`: one entry per building shape (coarse
-  solid, thickness, growth, validation) and the primitives :func:`box` ... :func:`torus`;
+  solid, thickness, growth, validation, the passage through it) and the primitives :func:`box` ... :func:`torus`;
 - :mod:`~pgflow_cli.geometry.remesh` (with :mod:`~pgflow_cli.geometry.triangulate`):
   facet remeshing and edge refinement to the panel size;
 - :mod:`~pgflow_cli.geometry.files`: mesh files (STL/OBJ/PLY/GLB) as solids;

@@ -199,6 +199,23 @@ class Shape:
         """(4, 4) rotation of the local frame before yaw, or None."""
         return None
 
+    def passage(self, b) -> tuple[np.ndarray, list[np.ndarray]] | None:
+        """The way through a building, before yaw (base centre at the origin): the unit direction of the
+        passage and polylines (p, 3) outlining it; None for a building one cannot fly through."""
+        return None
+
+
+def _rectangle_passage(length: float, width: float, height: float) -> tuple[np.ndarray, list[np.ndarray]]:
+    """A ``width`` x ``height`` passage from the ground, ``length`` along x: its two ends and four corner lines."""
+    ends = [np.array([[x, -width / 2, 0.0], [x, -width / 2, height], [x, width / 2, height],
+                      [x, width / 2, 0.0], [x, -width / 2, 0.0]]) for x in (-length / 2, length / 2)]
+    rungs = [np.stack([ends[0][k], ends[1][k]]) for k in range(4)]
+    return np.array([1.0, 0.0, 0.0]), [*ends, *rungs]
+
+
+#: Points on the drawn hole of a torus.
+THROAT_POINTS = 64
+
 
 def _open_after_growth(b, m: float, opening: Sequence[float]) -> None:
     if min(opening) <= 0.0:
@@ -282,6 +299,9 @@ class GateShape(Shape):
         _open_after_growth(b, m, (update["width"], update["height"]))
         return b.model_copy(update=update)
 
+    def passage(self, b) -> tuple[np.ndarray, list[np.ndarray]]:
+        return _rectangle_passage(b.depth, b.width, b.height)
+
 
 class TunnelShape(Shape):
     """A block ``size`` (length, width, height) with a passage ``opening`` (width, height): min(length, wall, roof)."""
@@ -307,6 +327,9 @@ class TunnelShape(Shape):
                   "opening": (b.opening[0] - 2 * m, b.opening[1] - m)}
         _open_after_growth(b, m, update["opening"])
         return b.model_copy(update=update)
+
+    def passage(self, b) -> tuple[np.ndarray, list[np.ndarray]]:
+        return _rectangle_passage(b.size[0], *b.opening)
 
 
 class TorusShape(Shape):
@@ -334,6 +357,14 @@ class TorusShape(Shape):
 
     def tilt(self, b) -> np.ndarray | None:
         return _rotation_z_to(b.axis)
+
+    def passage(self, b) -> tuple[np.ndarray, list[np.ndarray]]:
+        axis = np.asarray(b.axis, dtype=float) / np.linalg.norm(b.axis)
+        u = np.cross(axis, [0.0, 0.0, 1.0] if abs(axis[2]) < 0.9 else [1.0, 0.0, 0.0])
+        u /= np.linalg.norm(u)
+        v = np.cross(axis, u)
+        angle = np.linspace(0.0, 2.0 * np.pi, THROAT_POINTS + 1)[:, None]
+        return axis, [(b.major_radius - b.minor_radius) * (np.cos(angle) * u + np.sin(angle) * v)]
 
 
 class MeshShape(Shape):
