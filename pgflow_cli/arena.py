@@ -3,7 +3,7 @@
 :class:`VirtualArena` puts one :class:`~pgflow_cli.fake_tello.FakeTello` per drone on the
 scenario's loopback Tello addresses and streams their poses as mocap from a
 :class:`~pgflow_cli.natnet.MotiveServer` on its mocap address, so ``pgflow fly`` can be
-rehearsed end to end; :class:`ArenaFaults` (mocap drops, pushes, silent Tellos) are
+rehearsed end to end; :class:`ArenaFaults` (mocap drops, NaN poses, pushes, silent Tellos) are
 applied as each drone's take-off time passes.
 """
 
@@ -32,6 +32,14 @@ class MocapDrop:
 
 
 @dataclass(frozen=True)
+class NanPose:
+    """The mocap streams ``drone`` as tracked at a NaN pose from ``after_takeoff_s`` after its take-off (for good)."""
+
+    drone: str
+    after_takeoff_s: float
+
+
+@dataclass(frozen=True)
 class Push:
     """``drone`` is displaced by ``offset_m`` (ENU m) ``after_takeoff_s`` seconds after its take-off, once."""
 
@@ -47,9 +55,11 @@ class ArenaFaults:
     mocap_drops: tuple[MocapDrop, ...] = ()
     silent: frozenset[str] = frozenset()       # these Tellos never answer (powered off)
     pushes: tuple[Push, ...] = ()
+    nan_poses: tuple[NanPose, ...] = ()
 
     def names(self) -> set[str]:
-        return {d.drone for d in self.mocap_drops} | set(self.silent) | {p.drone for p in self.pushes}
+        return ({d.drone for d in self.mocap_drops} | set(self.silent) | {p.drone for p in self.pushes}
+                | {n.drone for n in self.nan_poses})
 
 
 class ArenaError(ValueError):
@@ -74,6 +84,14 @@ def parse_mocap_drop(text: str) -> MocapDrop:
     if tail:
         raise ArenaError(f"--mocap-drop {text!r}: expected NAME@SECONDS")
     return MocapDrop(name, seconds)
+
+
+def parse_nan_pose(text: str) -> NanPose:
+    """``NAME@T`` -> :class:`NanPose` (T seconds after NAME's take-off)."""
+    name, seconds, tail = _split_at(text, "--nan-pose")
+    if tail:
+        raise ArenaError(f"--nan-pose {text!r}: expected NAME@SECONDS")
+    return NanPose(name, seconds)
 
 
 def parse_push(text: str) -> Push:
@@ -153,6 +171,7 @@ class VirtualArena:
         self._lock = threading.Lock()
         self._takeoff_at = np.full(len(self.names), math.nan)
         self._dropped = np.zeros(len(self.names), dtype=bool)
+        self._nan = np.zeros(len(self.names), dtype=bool)
         self._pushed = np.zeros(len(faults.pushes), dtype=bool)
         self._log: list[tuple[float, str]] = []
         self.fakes: dict[str, FakeTello] = {}
@@ -197,12 +216,18 @@ class VirtualArena:
                 if not self._dropped[i] and since[i] >= drop.after_takeoff_s:
                     self._dropped[i] = True
                     self._note(now, f"mocap stopped tracking {drop.drone}")
-            dropped = self._dropped.copy()
+            for fault in self.faults.nan_poses:
+                i = self.names.index(fault.drone)
+                if not self._nan[i] and since[i] >= fault.after_takeoff_s:
+                    self._nan[i] = True
+                    self._note(now, f"mocap streams {fault.drone} tracked at a NaN pose")
+            dropped, nan = self._dropped.copy(), self._nan.copy()
         poses = [fake.pose() for fake in fakes]
         positions = np.array([p for p, _ in poses])
         yaw = np.array([y for _, y in poses])
         quaternions = np.stack([np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2), np.cos(yaw / 2)], axis=1)
         motive_p, motive_q = enu_to_motive(positions, quaternions, self.up_axis)
+        motive_p[nan] = math.nan
         return [(body, motive_p[i], motive_q[i], not dropped[i]) for i, body in enumerate(self.rigid_bodies)]
 
     def _note(self, now: float, text: str) -> None:

@@ -4,7 +4,7 @@
 wired by the same :mod:`pgflow_cli.run` (missions, contact monitor, log);
 only the two edges differ, and fly adds its own safety monitors:
 
-* :class:`MocapPoses` (the pose source) reads the latest ENU pose of every
+* :class:`~pgflow_cli.mocap.MocapPoses` (the pose source) reads the latest ENU pose of every
   drone's rigid body from a :class:`~pgflow_cli.natnet.NatNetClient`; the age
   of a pose is the time since its datagram arrived, its velocity the finite
   difference of successive distinct samples;
@@ -37,111 +37,20 @@ from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 
 import numpy as np
 
-from pgflow_cli.loop import Event, GuidanceLaw, LoopResult, Poses, State, TickRecord, WallClock
+from pgflow_cli.loop import Event, GuidanceLaw, LoopResult, State, TickRecord, WallClock
 from pgflow_cli.missions import MissionConfig
+from pgflow_cli.mocap import MocapPoses, MocapSample, mocap_counters, sample_bodies
 from pgflow_cli.natnet import describe_stream
 from pgflow_cli.run import open_log, prepare, scenario_loop
 from pgflow_cli.safety import (EmergencyStop, FlightInterrupts, Geofence, LandSwitch, MocapWatchdog, PreflightRefused,
                                ProximityAlarm, Refusal, TickClearance, check_batteries, check_mocap)
 
 if TYPE_CHECKING:
-    from pgflow_cli.natnet import NatNetClient, RigidBodyPose, ServerInfo
+    from pgflow_cli.natnet import NatNetClient, ServerInfo
     from pgflow_cli.scenario.models import Scenario
     from pgflow_cli.tello import TelloFleet
 
 log = logging.getLogger(__name__)
-
-
-# ----------------------------------------------------------------- mocap side
-
-@dataclass(frozen=True)
-class MocapSample:
-    """The mocap view of N drones at one instant (ENU).
-
-    positions : (N, 3) m, NaN where never tracked;  yaw_rad : (N,) NaN likewise;
-    seen : (N,) the rigid body is in the stream;  tracked : (N,) tracked in its latest frame;
-    received : (N,) ``time.monotonic()`` of the latest valid sample (NaN: none);
-    ages_s : (N,) now - received (inf: none);  rates_hz : (N,) valid samples per second.
-    """
-
-    positions: np.ndarray
-    yaw_rad: np.ndarray
-    seen: np.ndarray
-    tracked: np.ndarray
-    received: np.ndarray
-    ages_s: np.ndarray
-    rates_hz: np.ndarray
-
-
-def sample_bodies(latest: Mapping[int, "RigidBodyPose"], rigid_bodies: Sequence[int], now: float) -> MocapSample:
-    """Gather the poses of ``rigid_bodies`` (N ids) from a client's ``latest()`` into arrays, as of ``now``."""
-    n = len(rigid_bodies)
-    positions = np.full((n, 3), math.nan)
-    yaw = np.full(n, math.nan)
-    seen = np.zeros(n, dtype=bool)
-    tracked = np.zeros(n, dtype=bool)
-    received = np.full(n, math.nan)
-    rates = np.zeros(n)
-    for i, body in enumerate(rigid_bodies):
-        pose = latest.get(body)
-        if pose is None:
-            continue
-        seen[i], tracked[i] = True, pose.tracking_valid
-        positions[i] = pose.position_enu
-        yaw[i], received[i], rates[i] = pose.yaw_rad, pose.received_monotonic, pose.rate_hz
-    ages = np.where(np.isfinite(received), now - np.nan_to_num(received), math.inf)
-    return MocapSample(positions, yaw, seen, tracked, received, ages, rates)
-
-
-class MocapPoses:
-    """The pose source of a real flight: each drone's rigid body from a NatNet client.
-
-    rigid_bodies : N Motive rigid-body ids, in drone order.  The velocity of a
-    drone is the difference of its two latest distinct samples over their
-    receive times (zero until it has two); a stale drone keeps its last
-    position and velocity while its age grows.
-    """
-
-    def __init__(self, client: "NatNetClient", rigid_bodies: Sequence[int],
-                 clock: Callable[[], float] = time.monotonic):
-        self.client = client
-        self.rigid_bodies = tuple(int(b) for b in rigid_bodies)
-        self.clock = clock
-        n = len(self.rigid_bodies)
-        self.velocities = np.zeros((n, 3))
-        self.last: MocapSample | None = None
-        self._rate_sum = np.zeros(n)
-        self._rate_min = np.full(n, math.inf)
-        self._reads = 0
-
-    def sample(self) -> MocapSample:
-        """The current mocap view (no velocity update)."""
-        return sample_bodies(self.client.latest(), self.rigid_bodies, self.clock())
-
-    def poses(self, t: float) -> Poses:
-        sample = self.sample()
-        if self.last is not None:
-            dt = sample.received - self.last.received
-            moved = np.isfinite(dt) & (dt > 0)
-            self.velocities[moved] = (sample.positions[moved] - self.last.positions[moved]) / dt[moved, None]
-        self.last = sample
-        self._reads += 1
-        self._rate_sum += sample.rates_hz
-        self._rate_min = np.minimum(self._rate_min, sample.rates_hz)
-        return Poses(sample.positions.copy(), self.velocities.copy(), sample.ages_s.copy())
-
-    def lost_for(self, seconds: float) -> np.ndarray:
-        """(N,) True where the latest pose the loop read is older than ``seconds``."""
-        if self.last is None:
-            return np.zeros(len(self.rigid_bodies), dtype=bool)
-        return ~(self.last.ages_s <= seconds)
-
-    def rates(self) -> tuple[np.ndarray, np.ndarray]:
-        """(mean, min) per drone of the rigid-body rate (Hz) seen at the loop's reads."""
-        if self._reads == 0:
-            zeros = np.zeros(len(self.rigid_bodies))
-            return zeros, zeros
-        return self._rate_sum / self._reads, self._rate_min.copy()
 
 
 # ------------------------------------------------------------------ Tello side
@@ -487,6 +396,7 @@ def _summary(recorder: SummaryRecorder, mocap: MocapPoses, sink: TelloCommands, 
         "rc_rate_hz": dict(zip(sink.names, [number(r) for r in sink.rc_rate_hz()])),
         "mocap_rate_hz_mean": dict(zip(sink.names, [number(r) for r in rate_mean])),
         "mocap_rate_hz_min": dict(zip(sink.names, [number(r) for r in rate_min])),
+        "mocap_packets": mocap_counters(mocap.client.stats()),
         "takeoff_s": number(takeoff_s) if takeoff_s is not None else None,
         "wall_s": number(wall_s),
         "events": kinds,

@@ -12,7 +12,7 @@ import pytest
 #: unless a test names a group of its own.  These groups are handed out first, in this order: the e2e
 #: flights run on the wall clock (the twin's rehearsal about a minute, the others two together), the
 #: shipped scenarios are the longest computation; started last, any would leave one worker finishing alone.
-FIRST = ("loopback-twin", "test_fly_e2e.py", "test_sim_scenarios.py")
+FIRST = ("loopback-twin", "test_fly_e2e.py", "test_faults_e2e.py", "test_sim_scenarios.py")
 
 
 @pytest.hookimpl(optionalhook=True)        # a hook of pytest-xdist's: without it, never called

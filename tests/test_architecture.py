@@ -25,7 +25,7 @@ CONFINED = {
     "pgflow_cli.loop": (),
 }
 CONFINED_PACKAGES = {"pgflow_cli.flow": ("pgflow_cli.flow",)}
-NEVER_SIM = ("pgflow_cli.fly", "pgflow_cli.report", "pgflow_cli.arena", "pgflow_cli.fake_tello")
+NEVER_SIM = ("pgflow_cli.fly", "pgflow_cli.mocap", "pgflow_cli.report", "pgflow_cli.arena", "pgflow_cli.fake_tello")
 SIM = "pgflow_cli.sim"
 
 

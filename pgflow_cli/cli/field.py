@@ -240,6 +240,9 @@ def arena(
     yaw: float = typer.Option(0.0, "--yaw", metavar="DEG", help="heading of every fake Tello, CCW from east"),
     mocap_drop: Optional[list[str]] = typer.Option(
         None, "--mocap-drop", metavar="NAME@T", help="mocap stops tracking NAME T s after its take-off (repeatable)"),
+    nan_pose: Optional[list[str]] = typer.Option(
+        None, "--nan-pose", metavar="NAME@T",
+        help="mocap streams NAME as tracked at a NaN pose from T s after its take-off (repeatable)"),
     silent: Optional[list[str]] = typer.Option(None, "--silent", metavar="NAME",
                                                help="this fake Tello never answers (repeatable)"),
     push: Optional[list[str]] = typer.Option(
@@ -256,7 +259,7 @@ def arena(
     import threading
     import time
 
-    from pgflow_cli.arena import ArenaError, ArenaFaults, VirtualArena, parse_mocap_drop, parse_push
+    from pgflow_cli.arena import ArenaError, ArenaFaults, VirtualArena, parse_mocap_drop, parse_nan_pose, parse_push
     from pgflow_cli.fake_tello import TELLO_COMMAND_PORT
     from pgflow_cli.natnet import describe_stream
     from pgflow_cli.scenario.load import format_point
@@ -267,7 +270,8 @@ def arena(
     with exit_on(ArenaError, f"{scenario}: "), \
             exit_on(OSError, f"{scenario}: cannot bind the arena's addresses (", "): is another pgflow arena running?"):
         faults = ArenaFaults(mocap_drops=tuple(parse_mocap_drop(text) for text in mocap_drop or ()),
-                             silent=frozenset(silent or ()), pushes=tuple(parse_push(text) for text in push or ()))
+                             silent=frozenset(silent or ()), pushes=tuple(parse_push(text) for text in push or ()),
+                             nan_poses=tuple(parse_nan_pose(text) for text in nan_pose or ()))
         virtual = VirtualArena(plan, natnet_version=NATNET_VERSIONS[natnet], rate_hz=rate, takeoff_s=takeoff_s,
                                yaw_deg=yaw, faults=faults)
     stop = threading.Event()

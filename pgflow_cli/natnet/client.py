@@ -40,7 +40,9 @@ class RigidBodyPose:
     quaternion_enu : (4,) (qx, qy, qz, qw).
     yaw_rad : ENU yaw of quaternion_enu.
     tracking_valid : whether the most recent frame that held the body had it
-        tracked; an untracked frame does not move the pose.
+        tracked at a finite pose; an untracked frame (or a tracked one at a
+        NaN or infinite pose, counted in ``ClientStats.invalid_samples``) does
+        not move the pose.
     frame : Motive frame number of the latest valid sample; frames : how many
         valid samples arrived; received_monotonic : ``time.monotonic()`` of the
         latest valid sample (NaN if none); rate_hz : valid samples per second
@@ -67,6 +69,7 @@ class ClientStats:
     frames_received: int
     frames_without_version: int
     decode_errors: int
+    invalid_samples: int             # rigid-body samples flagged tracked with a non-finite pose, dropped
     last_frame_number: int | None
     last_frame_monotonic: float
     frame_rate_hz: float
@@ -140,6 +143,7 @@ class NatNetClient:
         self._frames_received = 0
         self._frames_without_version = 0
         self._decode_errors = 0
+        self._invalid_samples = 0
         self._last_frame_number: int | None = None
         self._last_frame_monotonic = math.nan
         self._model_wanted = True
@@ -206,7 +210,7 @@ class NatNetClient:
     def stats(self) -> ClientStats:
         with self._lock:
             return ClientStats(self._frames_received, self._frames_without_version, self._decode_errors,
-                               self._last_frame_number, self._last_frame_monotonic,
+                               self._invalid_samples, self._last_frame_number, self._last_frame_monotonic,
                                self._frame_rate.rate_hz(time.monotonic()))
 
     def latest(self) -> dict[int, RigidBodyPose]:
@@ -358,6 +362,8 @@ class NatNetClient:
             positions, quaternions = motive_to_enu([b.position for b in bodies], [b.quaternion for b in bodies],
                                                    self._up_axis)
             yaws = yaw_from_quaternion(quaternions)
+            # a NaN or infinite pose flagged tracked is no measurement: it leaves the body's pose where it was
+            finite = np.isfinite(positions).all(axis=1) & np.isfinite(quaternions).all(axis=1) & np.isfinite(yaws)
             # Poses hand out views of these arrays: make them read-only so no caller can alter another's.
             positions.setflags(write=False)
             quaternions.setflags(write=False)
@@ -370,7 +376,10 @@ class NatNetClient:
                 self._model_wanted = True
             for index, body in enumerate(bodies):
                 track = self._tracks.get(body.id)
-                if body.tracking_valid:
+                valid = body.tracking_valid and bool(finite[index])
+                if body.tracking_valid and not valid:
+                    self._invalid_samples += 1
+                if valid:
                     frames = track.pose.frames + 1 if track is not None else 1
                     pose = RigidBodyPose(body.id, self._names.get(body.id, ""), positions[index], quaternions[index],
                                          float(yaws[index]), body.mean_error, True, frame.frame_number, frames,
@@ -385,6 +394,6 @@ class NatNetClient:
                     track = self._tracks[body.id] = _BodyTrack(pose, self._rate_window_s)
                 else:
                     track.pose = pose
-                if body.tracking_valid:
+                if valid:
                     track.rate.add(now)
             self._frame_arrived.notify_all()
