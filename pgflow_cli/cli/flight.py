@@ -35,12 +35,15 @@ def sim(
     realtime: bool = typer.Option(False, "--realtime", help="pace the loop to the wall clock, as fly does"),
     plot: Optional[Path] = typer.Option(None, "--plot", metavar="FILE.png",
                                         help="draw the flown paths (top and side view) into this PNG"),
+    mcap: Optional[Path] = typer.Option(None, "--mcap", metavar="FILE.mcap",
+                                        help="write the flight as an MCAP file for Foxglove or PlotJuggler "
+                                             "(the viz extra)"),
 ) -> None:
     """Simulate the flight through the 40 Hz loop, write a log folder and print the flight report.
 
     Exits 0 when every drone finished without collision or geofence breach, 1 otherwise, 2 for bad input.
     """
-    check_outputs(("--out", "logs", out), ("--plot", "plot", plot))
+    check_outputs(("--out", "logs", out), ("--plot", "plot", plot), ("--mcap", "mcap", mcap))
     import shlex
     import sys
     import time
@@ -81,7 +84,25 @@ def sim(
         with _writing("--plot", plot):
             plot_flight(flight, read_meshes(run.folder), stored_scenario(run.folder), make_parent(plot))
         console.print(f"plot written to {plot}", highlight=False)
+    if mcap is not None:
+        from pgflow_cli.geometry import scene_meshes
+        from pgflow_cli.scenario import standoff
+
+        # the grown bodies guidance was built with (cached): no second meshing
+        grown = [m.mesh for m in scene_meshes(scene.scenario, standoff(scene.scenario))] if scene.meshes else []
+        _write_mcap(console, run.folder, mcap, grown)
     raise typer.Exit(EXIT_OK if report.success else EXIT_FLIGHT_FAILED)
+
+
+def _write_mcap(console, folder: Path, path: Path, grown=None) -> None:
+    """Write the flight of log ``folder`` into the MCAP file ``path`` (checked by check_outputs) and say so."""
+    from pgflow_cli.export.mcap import write_mcap
+    from pgflow_cli.logs import LogError
+
+    with _writing("--mcap", path), exit_on(LogError):
+        export = write_mcap(folder, make_parent(path), grown=grown)
+    console.print(f"MCAP written to {path} ({export.ticks} ticks, {export.events} events"
+                  f"{'' if export.grown else ', no grown bodies'})", highlight=False, soft_wrap=True)
 
 
 def replay(
@@ -94,13 +115,16 @@ def replay(
                                     help="recompute the guidance from the logged poses and compare with the logged commands"),
     check: bool = typer.Option(False, "--check",
                                help="exit 1 when the flight failed (collision, breach, goal not reached), as sim does"),
+    mcap: Optional[Path] = typer.Option(None, "--mcap", metavar="FILE.mcap",
+                                        help="write the flight as an MCAP file for Foxglove or PlotJuggler "
+                                             "(the viz extra)"),
 ) -> None:
     """Report, plot, animate or re-simulate a flight from its log folder alone.
 
     Damaged rows are skipped with a warning. Exits 0 when the log could be read, 2 when it cannot;
     with --check, 1 when the flight failed.
     """
-    check_outputs(("--plot", "plot", plot), ("--animate", "animation", animate))
+    check_outputs(("--plot", "plot", plot), ("--animate", "animation", animate), ("--mcap", "mcap", mcap))
     from rich.console import Console
 
     from pgflow_cli.logs import LogError, read_log, read_meshes
@@ -143,5 +167,7 @@ def replay(
         with exit_on(ValueError, f"{flight.folder / 'scenario.yaml'}: cannot rebuild the guidance: "):
             guidance = Guidance.from_scenario(scenario)
         console.print(resimulation(resimulate_flight(flight, guidance)), highlight=False, soft_wrap=True)
+    if mcap is not None:
+        _write_mcap(console, flight.folder, mcap)
     if check and not report.success:
         raise typer.Exit(EXIT_FLIGHT_FAILED)

@@ -7,7 +7,8 @@ flown or written.  A folder that does not exist yet is fine, as ``--out`` has
 always been: it is created when the output is written (:func:`make_parent`),
 so the check asks that the nearest existing folder above the path is a folder
 this user may write in.  A plot takes what matplotlib can save, an animation
-is a ``.gif`` or an ``.mp4``, and an ``.mp4`` needs ffmpeg on the PATH.
+is a ``.gif`` or an ``.mp4``, and an ``.mp4`` needs ffmpeg on the PATH; an
+MCAP file (``--mcap``) is a ``.mcap`` and needs the ``viz`` extra (foxglove-sdk).
 """
 
 from __future__ import annotations
@@ -18,8 +19,9 @@ from typing import Literal
 
 from pgflow_cli.cli.errors import fail
 
-#: What an output is: a figure (matplotlib), an animation (GIF, or MP4 through ffmpeg), or a folder of log folders.
-Kind = Literal["plot", "animation", "logs"]
+#: What an output is: a figure (matplotlib), an animation (GIF, or MP4 through ffmpeg), an MCAP file (Foxglove's
+#: SDK), or a folder of log folders.
+Kind = Literal["plot", "animation", "mcap", "logs"]
 
 
 def animation_suffixes() -> tuple[str, ...]:
@@ -64,7 +66,14 @@ def output_problem(kind: Kind, path: Path) -> str | None:
     if kind == "logs":
         return _folder_problem(path)
     suffix = path.suffix.lower()
-    if kind == "plot":
+    if kind == "mcap":
+        from pgflow_cli.export import viz_missing
+
+        if suffix != ".mcap":
+            return f"an MCAP file ends in .mcap, not {suffix or 'nothing'}"
+        if (missing := viz_missing()) is not None:
+            return f"an MCAP file {missing}"
+    elif kind == "plot":
         known = plot_suffixes()
         if suffix not in known:
             what = f"a {suffix} file" if suffix else "a file without a suffix"
