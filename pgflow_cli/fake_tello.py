@@ -29,6 +29,7 @@ import numpy as np
 from pgflow_cli.dynamics import TelloDynamics
 from pgflow_cli.rc import RC_LIMIT, body_velocity, enu_velocity, wrap_angle
 from pgflow_cli.scenario.models import SimConfig
+from pgflow_cli.tello_sdk import MOVES, READS, SdkCommand, SdkError, parse_command
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +61,8 @@ class FakeTelloParams:
     takeoff_s: float = 2.0                 # ... in about 2 s, then answers ok
     land_speed_mps: float = SimConfig.model_fields["land_speed_mps"].default
     idle_land_s: float = 15.0              # Tello SDK: lands after 15 s without a command
+    move_speed_cms: int = 100              # speed of move commands until `speed x` sets it (cm/s)
+    serial_number: str = "0TQZFAKE000001"
     rc_per_mps: float = 100.0              # the fake's own rc -> m/s (the real mapping is undocumented)
     yaw_rate_dps: float = 100.0            # yaw rate at rc d = 100 (a guess; SDK undocumented)
     battery_pct: float = 87.0
@@ -113,14 +116,21 @@ class FakeTello:
     """A simulated Tello EDU on ``ip:port`` (UDP), started on construction.
 
     It starts landed at ``position`` (ENU m; its z is the floor) heading ``yaw_deg``
-    (CCW from east).  Protocol: ``command`` -> ok (SDK mode; before it nothing else is
-    answered), ``port <state> <video>`` -> ok, ``battery?`` -> percent, ``takeoff`` -> ok
-    once it hovers at ``takeoff_height_m``, ``land`` -> ok on touchdown, ``emergency`` ->
-    ok, motors off (it falls), ``stop`` / ``keepalive`` -> ok, ``rc a b c d`` -> no reply,
-    flown until the next rc; anything else -> ``unknown command: ...``.  Any command
-    except a ``?`` read resets the idle timer; airborne and idle for ``idle_land_s`` it
-    lands by itself.  State goes to the client's IP on the state port at ``state_rate_hz``
-    after ``command``.
+    (CCW from east).  Protocol (:mod:`pgflow_cli.tello_sdk` parses and range-checks every
+    datagram; a refused one is answered ``error``, a bad ``rc`` is dropped): ``command`` ->
+    ok (SDK mode; before it nothing else is answered), ``port <state> <video>`` -> ok,
+    ``takeoff`` -> ok once it hovers at ``takeoff_height_m``, ``land`` -> ok on touchdown,
+    the moves (``up``/``down``/``left``/``right``/``forward``/``back`` x, ``cw``/``ccw`` x,
+    ``go`` x y z speed, ``flip`` d) -> ok once done (flown at ``speed`` cm/s, a flip
+    ends where it began), ``emergency`` -> ok, motors off (it falls), ``stop`` /
+    ``keepalive`` -> ok, ``speed x``, ``streamon``/``streamoff``/``mon``/``moff``/
+    ``mdirection x`` -> ok, the reads djitellopy asks (``battery?``, ``speed?``,
+    ``time?``, ``height?``, ``temp?``, ``attitude?``, ``baro?``, ``tof?``, ``wifi?``,
+    ``sdk?``, ``sn?``) -> their value, ``rc a b c d`` -> no reply, flown until the next
+    rc.  The SDK's idle timer: airborne with no command (any accepted one, reads
+    included) for ``idle_land_s`` it lands by itself, counted from the end of the
+    latest take-off, landing or move, never during one.  State goes to the client's IP
+    on the state port at ``state_rate_hz`` after ``command``.
     """
 
     def __init__(self, ip: str, position: tuple[float, float, float] = (0.0, 0.0, 0.0),
@@ -147,7 +157,9 @@ class FakeTello:
         self._client: tuple[str, int] | None = None
         self._state_port = TELLO_STATE_PORT
         self._last_command_t = time.monotonic()
-        self._maneuver_reply: tuple[str, int] | None = None   # where to send ok when takeoff/land ends
+        self._maneuver_reply: tuple[str, int] | None = None   # where to send ok when takeoff/land/a move ends
+        self._goto: tuple[np.ndarray, float] | None = None    # a move's target ENU position m, turn left rad
+        self._speed_cms = int(params.move_speed_cms)
         self._counts: dict[str, int] = {}
         self._replies: list[tuple[float, int, bytes, tuple[str, int]]] = []
         self._reply_seq = 0
@@ -251,7 +263,11 @@ class FakeTello:
                 return
             if self.faults.silent or self._rng_in.random() < self.faults.loss:
                 continue
-            self._handle(data.decode("utf-8", errors="replace").strip(), addr)
+            try:
+                self._handle(data.decode("utf-8", errors="replace").strip(), addr)
+            except Exception:   # whatever arrives, the drone flies on
+                log.exception("fake Tello %s: failed to handle %r", self.ip, data[:64])
+                self._reply("error", addr)
 
     def _reply(self, text: str, addr: tuple[str, int]) -> None:
         due = time.monotonic() + self.faults.reply_delay_s
@@ -272,50 +288,55 @@ class FakeTello:
             log.debug("fake Tello %s: send to %s failed: %s", self.ip, addr, exc)
 
     def _handle(self, text: str, addr: tuple[str, int]) -> None:
-        words = text.split()
-        if not words:
+        if not text:
             return
-        word = words[0].lower()
+        try:
+            command = parse_command(text)
+        except SdkError as exc:   # a real Tello names an unknown word and says error to bad arguments
+            command, refused = None, "error" if exc.word else str(exc)
+            word = exc.word or "<unknown>"     # counted by known words only: junk cannot grow the table
+        else:
+            word = command.word
         with self._lock:
             self._counts[word] = self._counts.get(word, 0) + 1
             if word != "command" and not self._sdk:
                 return
-            if not word.endswith("?"):
-                self._last_command_t = time.monotonic()
+            if command is None:
+                log.debug("fake Tello %s: refused %r", self.ip, text[:64])
+                if word != "rc":   # rc is never answered, not even a bad one
+                    self._reply(refused, addr)
+                return
+            self._last_command_t = time.monotonic()
             if word == "rc":
-                self._set_rc(words[1:])
+                if self._goto is None:
+                    self._rc = np.array(command.args, dtype=np.int64)
                 return
             if word in self.faults.error_on:
                 self._reply("error", addr)
                 return
-            reply = self._execute(word, words[1:], addr)
+            reply = self._execute(command, addr)
         if reply is not None:
             self._reply(reply, addr)
 
-    def _set_rc(self, args: list[str]) -> None:
-        try:
-            sticks = [int(a) for a in args]
-        except ValueError:
-            return
-        if len(sticks) == 4:
-            self._rc = np.clip(np.array(sticks, dtype=np.int64), -RC_LIMIT, RC_LIMIT)
-
-    def _execute(self, word: str, args: list[str], addr: tuple[str, int]) -> str | None:
+    def _execute(self, command: SdkCommand, addr: tuple[str, int]) -> str | None:
         """Run one SDK command (lock held); returns the immediate reply, None if deferred."""
+        word, args = command.word, command.args
         airborne = self._mode in (TAKING_OFF, FLYING)
+        if word in READS:
+            return self._read(word)
         if word == "command":
             self._sdk, self._client, self._state_port = True, addr, TELLO_STATE_PORT
             return "ok"
         if word == "port":
-            try:
-                self._state_port = int(args[0])
-            except (IndexError, ValueError):
-                return "error"
+            self._state_port = args[0]
             return "ok"
-        if word == "battery?":
-            return str(int(round(self._battery)))
+        if word == "speed":
+            self._speed_cms = args[0]
+            return "ok"
         if word in ("keepalive", "stop"):
             self._rc[:] = 0
+            if word == "stop" and self._goto is not None:
+                self._goto, self._maneuver_reply = None, None
             return "ok"
         if word == "takeoff":
             if self._mode != LANDED:
@@ -325,14 +346,49 @@ class FakeTello:
         if word == "land":
             if not airborne:
                 return "error"
-            self._mode, self._maneuver_reply = LANDING, addr
+            self._mode, self._maneuver_reply, self._goto = LANDING, addr, None
             return None
         if word == "emergency":
             if self._mode != LANDED:
                 self._mode = FALLING
-            self._maneuver_reply = None
+            self._maneuver_reply, self._goto = None, None
             return "ok"
-        return f"unknown command: {' '.join([word, *args])}"
+        if word in MOVES:
+            if self._mode != FLYING or self._goto is not None:
+                return "error"
+            self._goto, self._maneuver_reply, self._rc[:] = self._move_target(word, args), addr, 0
+            return None
+        return "ok"   # streamon, streamoff, mon, moff, mdirection: nothing to simulate
+
+    def _move_target(self, word: str, args: tuple) -> tuple[np.ndarray, float]:
+        """Where a move ends (lock held): ENU position m and the turn (rad, CCW) to fly; ``go`` sets its speed."""
+        yaw = self._yaw
+        if word in ("cw", "ccw"):
+            return self._position.copy(), math.radians(args[0]) * (-1 if word == "cw" else 1)
+        if word == "flip":
+            return self._position.copy(), 0.0
+        right, forward, up = {"up": (0, 0, 1), "down": (0, 0, -1), "left": (-1, 0, 0), "right": (1, 0, 0),
+                              "forward": (0, 1, 0), "back": (0, -1, 0)}.get(word, (0, 0, 0))
+        if word == "go":   # SDK: x forward, y left, z up
+            forward, right, up = args[0], -args[1], args[2]
+            self._speed_cms = args[3]
+        else:
+            right, forward, up = right * args[0], forward * args[0], up * args[0]
+        step = enu_velocity(np.array([right, forward, up], dtype=float) / 100.0, yaw)[0]
+        return self._position + step, 0.0
+
+    def _read(self, word: str) -> str:
+        """The answer to a read command (lock held), as djitellopy parses it."""
+        height_cm = 100.0 * (self._position[2] - self.ground_z)
+        if word == "attitude?":
+            yaw_cw_deg = -math.degrees(wrap_angle(self._yaw - self._yaw0))
+            return f"pitch:0;roll:0;yaw:{int(round(yaw_cw_deg))};"
+        if word == "tof?":
+            return f"{int(round(10 * max(TOF_MIN_CM, height_cm)))}mm"
+        return str({"battery?": int(round(self._battery)), "speed?": self._speed_cms,
+                    "time?": int(self._motor_time_s), "height?": int(round(height_cm)),
+                    "temp?": self.params.temperature_c[1], "baro?": int(round(self._position[2])),
+                    "wifi?": 90, "sdk?": 20, "sn?": self.params.serial_number}[word])
 
     # ----------------------------------------------------------------- physics
 
@@ -340,7 +396,7 @@ class FakeTello:
         p = self.params
         finished: tuple[str, int] | None = None
         with self._lock:
-            if self._mode in (TAKING_OFF, FLYING) and now - self._last_command_t > p.idle_land_s:
+            if self._mode == FLYING and self._goto is None and now - self._last_command_t > p.idle_land_s:
                 log.info("fake Tello %s: no command for %.1f s, landing", self.ip, p.idle_land_s)
                 self._mode, self._maneuver_reply = LANDING, None
             if self._mode == LANDED:
@@ -354,7 +410,7 @@ class FakeTello:
                 self._velocity[:] = (0.0, 0.0, climb)
                 self._position[2] = min(top, self._position[2] + climb * dt)
                 if self._position[2] >= top:
-                    self._mode, self._velocity[:] = FLYING, 0.0
+                    self._mode, self._velocity[:], self._last_command_t = FLYING, 0.0, now
                     finished, self._maneuver_reply = self._maneuver_reply, None
             elif self._mode == LANDING:
                 self._velocity[:] = (0.0, 0.0, -p.land_speed_mps)
@@ -368,10 +424,26 @@ class FakeTello:
                 self._position[2] += self._velocity[2] * dt
                 if self._position[2] <= self.ground_z:
                     self._position[2], self._mode, self._velocity[:], self._rc[:] = self.ground_z, LANDED, 0.0, 0
+            elif self._goto is not None:
+                if self._step_move(dt):
+                    self._goto, self._last_command_t = None, now
+                    finished, self._maneuver_reply = self._maneuver_reply, None
             else:
                 self._fly(dt)
         if finished is not None:
             self._reply("ok", finished)
+
+    def _step_move(self, dt: float) -> bool:
+        """One step of a move toward its target at the set speed and yaw rate (lock held); True on arrival."""
+        target, turn = self._goto
+        gap = target - self._position
+        distance, reach = float(np.linalg.norm(gap)), self._speed_cms / 100.0 * dt
+        self._velocity = gap / distance * self._speed_cms / 100.0 if distance > reach else np.zeros(3)
+        self._position = target.copy() if distance <= reach else self._position + gap / distance * reach
+        step = math.copysign(min(abs(turn), math.radians(self.params.yaw_rate_dps) * dt), turn)
+        self._yaw = float(wrap_angle(self._yaw + step))
+        self._goto = (target, turn - step)
+        return distance <= reach and turn == step
 
     def _fly(self, dt: float) -> None:
         """Integrate the rc sticks (lock held)."""

@@ -100,9 +100,10 @@ def test_nothing_is_answered_before_command(make):
     assert client.ask("command") == "ok"
     assert client.ask("battery?") == "87"
     assert client.ask("land") == "error"            # not flying
-    assert client.ask("flip x") == "unknown command: flip x"
+    assert client.ask("flip x") == "error"               # a known command with a bad argument
+    assert client.ask("dance 3") == "unknown command: dance 3"
     assert client.ask("port nope 11111") == "error"
-    assert fake.received() == {"battery?": 2, "command": 1, "land": 1, "flip": 1, "port": 1}
+    assert fake.received() == {"battery?": 2, "command": 1, "land": 1, "flip": 1, "port": 1, "<unknown>": 1}
 
 
 def test_state_string_parses_with_djitellopy(make):
@@ -173,13 +174,17 @@ def test_emergency_drops_the_drone(make):
     assert client.ask("emergency") == "ok"          # harmless when landed
 
 
-def test_lands_itself_without_commands(make):
-    fake, client = make("127.0.0.76", params=FakeTelloParams(takeoff_s=0.2, land_speed_mps=3.0,
+def test_lands_itself_without_commands_counted_from_the_end_of_take_off(make):
+    # the SDK: "Tello lands automatically if it receives no command for 15 seconds", a read included
+    fake, client = make("127.0.0.76", params=FakeTelloParams(takeoff_s=0.6, land_speed_mps=3.0,
                                                              idle_land_s=0.4))
     client.enter_sdk()
-    assert client.ask("takeoff", timeout_s=2.0) == "ok"
+    assert client.ask("takeoff", timeout_s=2.0) == "ok"   # 0.6 s climbing: the idle timer waits for its end
     assert fake.mode == "flying"
-    client.ask("battery?")                          # a read does not count as a command
+    for _ in range(5):                              # reads every 0.2 s keep it up for 1 s
+        assert client.ask("battery?") == "87"
+        time.sleep(0.2)
+        assert fake.mode == "flying"
     assert wait_for(lambda: fake.mode == "landed", 3.0)
     assert fake.pose()[0][2] == 0.0
     assert client.reply(0.1) is None                # the self-landing is not answered
@@ -216,3 +221,90 @@ def test_loss_is_seeded_and_near_its_fraction(make):
     # binomial(200, 0.5): mean 100, sd 7.1; +-4 sd
     assert 72 <= counts[0] <= 128
     assert counts[0] == counts[1]
+
+
+# ------------------------------------------------------------- hostile datagrams
+
+KILLERS = ["rc 1e23 0 0 0", "rc 100000000000000000000000 0 0 0", "rc 101 0 0 0", "rc nan 0 0 0", "rc 1 2 3",
+           "port 99999 11111", "port -1 11111", "port 0 0", "forward 1e9", "go 0 0 0 50", "cw 361", "speed 0",
+           "battery? now", "\x00\xff\xfe garbage", "x" * 4000, "command " * 300, "flip", "takeoff 1"]
+
+
+def test_the_fake_survives_any_datagram_and_flies_on(make):
+    fake, client = make("127.0.0.81", params=FAST, dynamics=QUICK)
+    client.enter_sdk()
+    assert client.ask("takeoff", timeout_s=2.0) == "ok"
+    client.send("rc 0 50 0 0")
+    for text in KILLERS:
+        answer = client.ask(text, timeout_s=0.3)
+        assert answer in (None, "error") or answer.startswith("unknown command: "), (text, answer)
+        if text.startswith("rc"):
+            assert answer is None                   # rc is never answered
+    client.sock.sendto(bytes(range(256)), client.addr)
+    assert client.reply(1.0).isprintable()            # named back without its control bytes
+    assert client.ask("battery?") == "87"           # the thread is alive and answers
+    np.testing.assert_array_equal(fake.rc, [0, 50, 0, 0])   # no refused rc changed the sticks
+    state = Tello.parse_state(client.state_line())   # still streaming to the port it was given
+    assert state["h"] == 90
+    assert client.ask("land", timeout_s=2.0) == "ok" and fake.mode == "landed"
+    assert len(fake.received()) <= 12                # junk is counted as <unknown>, not one word each
+
+
+def test_the_reads_djitellopy_asks_parse_as_it_parses_them(make):
+    fake, client = make("127.0.0.82", (0.0, 0.0, 0.0), 0.0, params=FAST)
+    client.enter_sdk()
+    assert client.ask("takeoff", timeout_s=2.0) == "ok"
+    integers = {word: int(client.ask(word)) for word in ("battery?", "speed?", "time?", "height?", "temp?",
+                                                          "baro?", "wifi?", "sdk?")}
+    assert integers["battery?"] == 87 and integers["speed?"] == 100 and integers["height?"] == 90
+    assert integers["sdk?"] == 20 and integers["temp?"] == 62 and integers["baro?"] == 1
+    assert Tello.parse_state(client.ask("attitude?")) == {"pitch": 0, "roll": 0, "yaw": 0}
+    assert int(client.ask("tof?")[:-2]) / 10 == 90.0     # djitellopy: cm from "900mm"
+    assert client.ask("sn?") == FAST.serial_number
+    assert client.ask("speed 50") == "ok" and client.ask("speed?") == "50"
+
+
+def test_moves_fly_their_distance_and_answer_when_done(make):
+    fake, client = make("127.0.0.83", (0.0, 0.0, 0.0), 90.0, params=FAST)   # heading north
+    client.enter_sdk()
+    assert client.ask("takeoff", timeout_s=2.0) == "ok"
+    client.send("forward 50")                         # 0.5 m at 1 m/s
+    assert client.reply(0.2) is None                  # not before it is there
+    assert client.reply(1.0) == "ok"
+    np.testing.assert_allclose(fake.pose()[0], [0.0, 0.5, 0.9], atol=1e-9)
+    assert client.ask("go 0 30 -20 50", timeout_s=2.0) == "ok"   # SDK go: x forward, y left, z up
+    np.testing.assert_allclose(fake.pose()[0], [-0.3, 0.5, 0.7], atol=1e-9)
+    assert client.ask("cw 90", timeout_s=2.0) == "ok"            # 100 deg/s
+    assert fake.pose()[1] == pytest.approx(0.0, abs=1e-9)
+    assert client.ask("up 20", timeout_s=0.1) is None and client.ask("left 20", timeout_s=0.1) == "error"   # busy
+    assert client.reply(1.0) == "ok"
+    assert client.ask("land", timeout_s=2.0) == "ok"
+    assert client.ask("forward 50") == "error"        # not flying
+
+
+@pytest.mark.parametrize("text, why", [
+    ("rc 1e23 0 0 0", "rc argument 1: '1e23' is not an integer"),
+    ("rc 0 0 0 -101", "rc argument 4: -101 is outside -100..100"),
+    ("port 99999 11111", "port argument 1: 99999 is outside 1..65535"),
+    ("forward 19", "forward argument 1: 19 is outside 20..500"),
+    ("go 20 -20 0 10", "go: x, y and z may not all lie within -20..20 cm"),
+    ("flip up", "flip argument 1: expected one of l, r, f, b"),
+    ("land now", "land takes 0 arguments, got 1"),
+    ("sn? 1", "sn? takes no arguments"),
+    ("warp 9", "unknown command: warp 9"),
+])
+def test_sdk_parsing_refuses_what_the_sdk_does_not_allow(text, why):
+    from pgflow_cli.tello_sdk import SdkError, parse_command
+
+    with pytest.raises(SdkError) as refused:
+        parse_command(text)
+    assert str(refused.value) == why
+
+
+def test_sdk_parsing_reads_the_commands_it_allows():
+    from pgflow_cli.tello_sdk import SdkCommand, parse_command
+
+    assert parse_command("RC -100 +5 0 100") == SdkCommand("rc", (-100, 5, 0, 100))
+    assert parse_command("go 0 30 -20 50") == SdkCommand("go", (0, 30, -20, 50))
+    assert parse_command("flip L") == SdkCommand("flip", ("l",))
+    assert parse_command("  tof?  ") == SdkCommand("tof?", ())
