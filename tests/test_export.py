@@ -8,6 +8,12 @@ import sys
 
 import numpy as np
 import pytest
+
+# a venv made before the viz extra and these test dependencies joined (pip install -e '.[test,viz]', as README
+# and CI do) skips this file with that reason, instead of stopping the whole run at collection
+for module in ("foxglove", "mcap", "mcap_protobuf"):
+    pytest.importorskip(module, reason="needs pip install -e '.[test,viz]'")
+
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 from typer.testing import CliRunner
