@@ -21,6 +21,7 @@ import yaml
 from typer.testing import CliRunner
 
 from pgflow_cli.cli import app
+from pgflow_cli.scenario.models import MAX_BUILDINGS, MAX_DRONES, MAX_LENGTH_M, MIN_LENGTH_M
 
 SCENARIOS = sorted((Path(__file__).resolve().parents[1] / "scenarios").glob("*.yaml"))
 
@@ -118,7 +119,7 @@ INVALID = [
     ("rate-hz-500", _set(("guidance", "rate_hz"), 500), "guidance.rate_hz", ("rate_hz: 500", None),
      ["must be <= 200", "got 500"]),
     ("negative-radius", _set(("buildings", 1, "radius"), -1), "buildings[1].radius", ("radius: -1", None),
-     ["must be > 0", "got -1"]),
+     ["must be >= 0.001", "got -1"]),
     ("wrong-type", _set(("drones", 0, "start"), [-3.0, "west", 1.0]), "drones[0].start[1]", ("west", None),
      ["expected a number", "'west'"]),
     ("short-point", _set(("drones", 1, "goals"), [[-3.0, 0.0]]), "drones[1].goals[0]", ("[-3.0, 0.0]", "blue"),
@@ -370,7 +371,10 @@ def test_schema_has_the_shapes_bounds_and_no_internal_field():
     assert set(items["discriminator"]["mapping"]) == {"box", "prism", "cylinder", "gate", "torus", "tunnel", "mesh"}
     rate = schema["$defs"]["GuidanceConfig"]["properties"]["rate_hz"]
     assert (rate["minimum"], rate["maximum"]) == (1, 200)
-    assert schema["$defs"]["Cylinder"]["properties"]["radius"]["exclusiveMinimum"] == 0
+    radius = schema["$defs"]["Cylinder"]["properties"]["radius"]
+    assert (radius["minimum"], radius["maximum"]) == (MIN_LENGTH_M, MAX_LENGTH_M)
+    assert schema["properties"]["drones"]["maxItems"] == MAX_DRONES
+    assert schema["properties"]["buildings"]["maxItems"] == MAX_BUILDINGS
     assert "base_dir" not in json.dumps(schema)
 
 

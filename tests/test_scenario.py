@@ -84,7 +84,7 @@ def test_error_carries_path_key_and_line(tmp_path):
         """) + ONE_DRONE)
     error = _error(path)
     assert (error.path, error.key, error.line) == (path, "buildings[0].height", 8)
-    assert str(error) == f"{path}:8: buildings[0].height: must be > 0, got 0"
+    assert str(error) == f"{path}:8: buildings[0].height: must be >= 0.001, got 0"
 
 
 def test_target_kind_tag_is_not_part_of_the_key_path(tmp_path):

@@ -18,7 +18,8 @@ from typer.testing import CliRunner
 from pgflow_cli.cli import app
 from pgflow_cli.scenario import ScenarioError, load_scenario
 from pgflow_cli.scenario.load import MAX_MESSAGE_CHARS, MAX_SCENARIO_BYTES, MAX_YAML_DEPTH, MAX_YAML_NODES
-from pgflow_cli.scenario.models import NAME_MAX_CHARS
+from pgflow_cli.scenario.models import (COORDINATE_LIMIT_M, MAX_BUILDINGS, MAX_DRONES, MAX_GOALS, MAX_LENGTH_M, MIN_LENGTH_M,
+                                         NAME_MAX_CHARS)
 
 GOOD = """\
 name: t
@@ -109,7 +110,7 @@ def test_a_whole_number_too_long_to_read(tmp_path):
 def test_control_characters_in_the_file(tmp_path, char, column):
     path = _file(tmp_path, GOOD.replace("name: t", f"na{char}me: t"))
     assert _check(path) == (f"{path}:1: control character U+{ord(char):04X} (column {column}); "
-                            "a scenario is plain text")
+                            "a scenario file is plain text")
 
 
 def test_a_lone_surrogate_in_a_name_is_refused_at_load(tmp_path):
@@ -120,19 +121,19 @@ def test_a_lone_surrogate_in_a_name_is_refused_at_load(tmp_path):
 def test_a_file_over_the_size_limit_is_not_read(tmp_path):
     path = _file(tmp_path, GOOD + "#" + "x" * MAX_SCENARIO_BYTES + "\n")
     line = _check(path)
-    assert line == f"{path}: {path.stat().st_size:,} bytes, over the 1 MiB limit of a scenario file"
+    assert line == f"{path}: {path.stat().st_size:,} bytes, over the 256 KiB limit of a scenario file"
 
 
 @pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no FIFOs here")
 def test_a_fifo_is_refused_without_blocking(tmp_path):
     path = tmp_path / "pipe.yaml"
     os.mkfifo(path)
-    assert _check(path) == f"{path}: not a regular file (a scenario is a YAML file)"
+    assert _check(path) == f"{path}: not a regular file; a scenario file must be one"
 
 
 @pytest.mark.skipif(not Path("/dev/zero").exists(), reason="no /dev/zero here")
 def test_a_device_is_refused_without_reading_it():
-    assert _check(Path("/dev/zero")) == "/dev/zero: not a regular file (a scenario is a YAML file)"
+    assert _check(Path("/dev/zero")) == "/dev/zero: not a regular file; a scenario file must be one"
 
 
 def test_windows_line_ends_still_give_the_right_lines(tmp_path):
@@ -145,9 +146,9 @@ def test_windows_line_ends_still_give_the_right_lines(tmp_path):
 
 @pytest.mark.parametrize("old, key, line", [("name: t", "name", 1), ("name: red", "drones[0].name", 5)])
 def test_names_are_capped(tmp_path, old, key, line):
-    path = _file(tmp_path, GOOD.replace(old, old.split(":")[0] + ": " + "x" * 900_000, 1))
+    path = _file(tmp_path, GOOD.replace(old, old.split(":")[0] + ": " + "x" * 200_000, 1))
     message = _check(path)
-    assert message.startswith(f"{path}:{line}: {key}: must be at most {NAME_MAX_CHARS} characters, got 900000: 'xxx")
+    assert message.startswith(f"{path}:{line}: {key}: must be at most {NAME_MAX_CHARS} characters, got 200000: 'xxx")
     assert len(message) - len(str(path)) < 150       # the value is cut short; the path is the test's own
 
 
@@ -180,3 +181,37 @@ def test_the_schema_states_the_name_cap_the_loader_applies(tmp_path):
             load_scenario(_file(tmp_path, yaml.safe_dump(long)))
     text = json.dumps(schema)
     assert text.count(f'"maxLength": {NAME_MAX_CHARS}') >= 5   # scenario, building, drone, follow, 2 targets
+
+
+# --------------------------------------------------------- counts and sizes
+
+def _drone(i: int) -> str:
+    return f"  - {{name: d{i}, start: [{-4 + (i % 40) * 0.2:.1f}, {-4 + (i // 40) * 0.4:.1f}, 1], goals: [[3, 0, 1]]}}\n"
+
+
+@pytest.mark.parametrize("text, key, limit", [
+    (GOOD.replace("goals: [[3, 0, 1]]", "goals: [" + ", ".join(["[3, 0, 1]"] * (MAX_GOALS + 1)) + "]"),
+     "drones[0].goals", MAX_GOALS),
+    (GOOD.split("drones:")[0] + "drones:\n" + "".join(_drone(i) for i in range(MAX_DRONES + 1)),
+     "drones", MAX_DRONES),
+    (GOOD + "buildings:\n" + "".join(f"  - {{name: b{i}, shape: box, size: [0.1, 0.1, 0.1], center: [{i * 0.01}, 4, 0]}}\n"
+                                     for i in range(MAX_BUILDINGS + 1)), "buildings", MAX_BUILDINGS),
+])
+def test_counts_are_capped_before_anything_is_meshed(tmp_path, text, key, limit):
+    path = _file(tmp_path, text)
+    assert _check(path).endswith(f": {key}: allows at most {limit} item(s), got {limit + 1}")
+
+
+@pytest.mark.parametrize("building, key, message", [
+    ("{name: b, shape: gate, width: 1, height: 1e308, thickness: 0.3, depth: 0.4, center: [0, 2, 0]}",
+     "buildings[0].height", f"must be <= {MAX_LENGTH_M:g}, got 1e+308"),
+    ("{name: b, shape: prism, sides: 6, radius: 1e-300, height: 1, center: [0, 2, 0]}",
+     "buildings[0].radius", f"must be >= {MIN_LENGTH_M:g}, got 1e-300"),
+    ("{name: b, shape: box, size: [1e308, 1e308, 1e308], center: [0, 2, 0]}",
+     "buildings[0].size[0]", f"must be <= {MAX_LENGTH_M:g}, got 1e+308"),
+    ("{name: b, shape: box, size: [1, 1, 1], center: [1e300, 2, 0]}",
+     "buildings[0].center[0]", f"must be <= {COORDINATE_LIMIT_M:g}, got 1e+300"),
+])
+def test_dimensions_are_bounded_by_the_schema(tmp_path, building, key, message):
+    path = _file(tmp_path, GOOD + f"buildings:\n  - {building}\n")
+    assert _check(path) == f"{path}:7: {key}: {message}"

@@ -35,7 +35,7 @@ def fly(
     dry_run: bool = typer.Option(False, "--dry-run",
                                  help="run the whole loop on live mocap without taking off or sending rc"),
     out: Path = typer.Option(Path("logs"), "--out", metavar="DIR", help="the log folder goes under this folder"),
-    duration: Optional[float] = typer.Option(None, "--duration", metavar="S", min=0,
+    duration: Optional[float] = typer.Option(None, "--duration", metavar="S", min=0, max=3600,
                                              help="flight time, then every drone lands "
                                                   "(default: the scenario's fly.duration_s)"),
 ) -> None:

@@ -28,7 +28,7 @@ def _writing(option: str, path: Path) -> Iterator[None]:
 
 def sim(
     scenario: Path = typer.Argument(..., metavar="SCENARIO", help="the scenario YAML file"),
-    duration: Optional[float] = typer.Option(None, "--duration", metavar="S", min=0,
+    duration: Optional[float] = typer.Option(None, "--duration", metavar="S", min=0, max=3600,
                                              help="longest flight in simulated seconds (default: the scenario's sim.duration_s)"),
     seed: Optional[int] = typer.Option(None, "--seed", metavar="N", help="noise seed (default: the scenario's sim.seed)"),
     out: Path = typer.Option(Path("logs"), "--out", metavar="DIR", help="the log folder goes under this folder"),

@@ -12,7 +12,6 @@ from __future__ import annotations
 import difflib
 import functools
 import re
-import stat
 import types
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +19,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Iterable, Literal, Union, get_
 
 from pydantic import BaseModel
 
+from pgflow_cli.reading import InputFileError, read_text
 from pgflow_cli.scenario.models import Scenario
 
 if TYPE_CHECKING:
@@ -34,15 +34,14 @@ Problem = tuple[Loc, str]
 _DISCRIMINATORS = ("shape", "kind")  # the keys that pick a building's or target's model
 
 # Limits on what a scenario file may hold, checked before anything walks it (the shipped files are
-# under 4 KiB and nest 5 levels).  MAX_YAML_NODES: no more values, aliases expanded, than a 1 MiB file
+# under 4 KiB and nest 5 levels).  MAX_YAML_NODES: no more values, aliases expanded, than a 256 KiB file
 # without aliases could spell out, so an alias bomb is refused at once.
-MAX_SCENARIO_BYTES = 1 << 20   # checked before the file is read
+MAX_SCENARIO_BYTES = 256 << 10  # checked before the file is read: PyYAML composes it in a few seconds
 MAX_YAML_DEPTH = 64            # lists and mappings nested, aliases followed
 MAX_YAML_NODES = 1_000_000     # values once aliases are expanded
 MAX_NUMBER_CHARS = 400         # digits of a whole number (Python reads no more than 4300)
 MAX_MESSAGE_CHARS = 400        # an error or warning line: a huge value never floods the terminal
 
-_NON_PRINTABLE = re.compile("[^\t\n\r\x20-\x7e\x85\xa0-\ud7ff\ue000-\ufffd\U00010000-\U0010ffff]")
 _SURROGATE = re.compile("[\ud800-\udfff]")
 
 
@@ -122,30 +121,9 @@ def _tab_problem(text: str, mark: yaml.Mark) -> str:
 def _read_text(path: Path) -> str:
     """The file's text: a regular file of at most :data:`MAX_SCENARIO_BYTES`, UTF-8, no control characters."""
     try:
-        info = path.stat()
-        if stat.S_ISDIR(info.st_mode):
-            raise IsADirectoryError(21, "Is a directory")  # the one line it always gave
-        elif not stat.S_ISREG(info.st_mode):
-            raise ScenarioError(f"{path}: not a regular file (a scenario is a YAML file)", path=path)
-        with path.open("rb") as file:
-            raw = file.read(MAX_SCENARIO_BYTES + 1)
-    except OSError as exc:
-        raise ScenarioError(f"{path}: cannot read: {exc.strerror or exc}", path=path) from None
-    if max(info.st_size, len(raw)) > MAX_SCENARIO_BYTES:
-        size = f"{info.st_size:,} bytes" if info.st_size > MAX_SCENARIO_BYTES else "larger"
-        raise ScenarioError(f"{path}: {size}, over the 1 MiB limit of a scenario file", path=path)
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ScenarioError(f"{path}: not UTF-8 text (byte {exc.start})", path=path) from None
-    text = text.replace("\r\n", "\n").replace("\r", "\n")  # universal newlines, as read_text reads
-    bad = _NON_PRINTABLE.search(text)
-    if bad is not None:
-        line = text.count("\n", 0, bad.start()) + 1
-        column = bad.start() - (text.rfind("\n", 0, bad.start()) + 1) + 1
-        message = f"control character U+{ord(bad.group()):04X} (column {column}); a scenario is plain text"
-        raise ScenarioError(_located(path, line, "", message), path=path, line=line)
-    return text
+        return read_text(path, MAX_SCENARIO_BYTES, "a scenario file")
+    except InputFileError as exc:
+        raise ScenarioError(str(exc), path=path, line=exc.line) from None
 
 
 def _refuse_expansion(path: Path, root: yaml.Node) -> None:

@@ -32,8 +32,22 @@ def _whole(value: Any) -> Any:
 Number = Annotated[float, Strict()]  # strict: an int or a float, never text or a flag
 Whole = Annotated[int, BeforeValidator(_whole)]  # bounds go before its validator (see rigid_body) or the schema loses them
 Flag = Annotated[bool, Strict()]
-Point = tuple[Number, Number, Number]
+COORDINATE_LIMIT_M = 10_000.0
+"""No coordinate (or vector component) beyond this: a 20 km arena is far past any flight arena."""
+MIN_LENGTH_M, MAX_LENGTH_M = 0.001, 1000.0
+"""A building dimension, a drone radius, a panel size: a millimetre to a kilometre."""
+Coordinate = Annotated[Number, Field(ge=-COORDINATE_LIMIT_M, le=COORDINATE_LIMIT_M)]
+Point = tuple[Coordinate, Coordinate, Coordinate]
 PositiveFloat = Annotated[Number, Field(gt=0)]
+Length = Annotated[Number, Field(ge=MIN_LENGTH_M, le=MAX_LENGTH_M)]
+
+# How many of each a scenario may hold: every count is checked before anything is meshed or flown, and
+# `pgflow schema` states them (maxItems).  pgflow bench's largest scene has 100 buildings.
+MAX_BUILDINGS = 100
+MAX_DRONES = 256
+MAX_TARGETS = 32
+MAX_GOALS = 1000      # per drone
+MAX_POINTS = 1000     # per waypoint target
 ANGLE_LIMIT_DEG = 360.0
 Angle = Annotated[Number, Field(ge=-ANGLE_LIMIT_DEG, le=ANGLE_LIMIT_DEG)]
 
@@ -117,8 +131,8 @@ class GuidanceConfig(_Model):
     speed: PositiveFloat = Field(0.5, description="commanded cruise speed, m/s")
     arrival_radius: PositiveFloat = Field(0.15, description="a goal is reached within this distance, m")
     braking_distance: PositiveFloat = Field(0.5, description="speed ramps down linearly inside this distance of the goal, m")
-    panel_size: PositiveFloat = Field(0.25, description="target edge length of building panels, m")
-    flow_panel_size: PositiveFloat | None = Field(
+    panel_size: Length = Field(0.25, description="target edge length of building panels, m")
+    flow_panel_size: Length | None = Field(
         None, description="target edge length of the panels of the grown bodies guidance solves for, m; null: panel_size. "
                           "Grown walls are thicker by twice the standoff, so they allow coarser panels, and the solve per "
                           "step costs the square of their count")
@@ -175,7 +189,7 @@ class Box(_Building):
     """A rectangular block standing on its base centre."""
 
     shape: Literal["box"]
-    size: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = Field(description="[x, y, z] extent, m")
+    size: tuple[Length, Length, Length] = Field(description="[x, y, z] extent, m")
 
 
 class Prism(_Building):
@@ -183,34 +197,34 @@ class Prism(_Building):
 
     shape: Literal["prism"]
     sides: Whole = Field(ge=3, le=64, description="number of sides")
-    radius: PositiveFloat = Field(description="circumradius, m")
-    height: PositiveFloat = Field(description="height, m")
+    radius: Length = Field(description="circumradius, m")
+    height: Length = Field(description="height, m")
 
 
 class Cylinder(_Building):
     """An upright circular cylinder."""
 
     shape: Literal["cylinder"]
-    radius: PositiveFloat = Field(description="radius, m")
-    height: PositiveFloat = Field(description="height, m")
+    radius: Length = Field(description="radius, m")
+    height: Length = Field(description="height, m")
 
 
 class Gate(_Building):
     """An arch (two posts and a lintel, one solid) whose passage runs along x before yaw."""
 
     shape: Literal["gate"]
-    width: PositiveFloat = Field(description="width of the opening, m")
-    height: PositiveFloat = Field(description="height of the opening from the ground, m")
-    thickness: PositiveFloat = Field(description="thickness of the posts and the lintel, m")
-    depth: PositiveFloat = Field(description="extent along the passage (x before yaw), m")
+    width: Length = Field(description="width of the opening, m")
+    height: Length = Field(description="height of the opening from the ground, m")
+    thickness: Length = Field(description="thickness of the posts and the lintel, m")
+    depth: Length = Field(description="extent along the passage (x before yaw), m")
 
 
 class Torus(_Building):
     """A ring to fly through; ``center`` is its centre (not its base)."""
 
     shape: Literal["torus"]
-    major_radius: PositiveFloat = Field(description="distance from the centre to the tube's centre line, m")
-    minor_radius: PositiveFloat = Field(description="radius of the tube, m")
+    major_radius: Length = Field(description="distance from the centre to the tube's centre line, m")
+    minor_radius: Length = Field(description="radius of the tube, m")
     axis: Point = Field((0.0, 0.0, 1.0), description="direction of the ring's axis (the flight direction through it)")
 
     @field_validator("axis")
@@ -233,8 +247,8 @@ class Tunnel(_Building):
     """A block with a rectangular passage from the ground up, along x before yaw."""
 
     shape: Literal["tunnel"]
-    size: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = Field(description="[length, width, height] of the block, m")
-    opening: tuple[PositiveFloat, PositiveFloat] = Field(description="[width, height] of the passage from the ground, m")
+    size: tuple[Length, Length, Length] = Field(description="[length, width, height] of the block, m")
+    opening: tuple[Length, Length] = Field(description="[width, height] of the passage from the ground, m")
 
     @field_validator("opening")
     @classmethod
@@ -251,7 +265,7 @@ class MeshFile(_Building):
 
     shape: Literal["mesh"]
     file: str = Field(description="STL/OBJ/PLY/GLB path, relative to the scenario file")
-    scale: PositiveFloat = Field(1.0, description="factor from file units to metres")
+    scale: Number = Field(1.0, ge=1e-6, le=1e6, description="factor from file units to metres")
 
 
 Building = Annotated[Union[Box, Prism, Cylinder, Gate, Torus, Tunnel, MeshFile],
@@ -277,10 +291,10 @@ class Drone(_Model):
 
     name: Name = Field(description="unique drone name")
     start: Point = Field(description="position where guidance takes over (after take-off), m")
-    goals: tuple[Point, ...] | None = Field(None, min_length=1, description="goals visited in order, m")
+    goals: tuple[Point, ...] | None = Field(None, min_length=1, max_length=MAX_GOALS, description="goals visited in order, m")
     follow: str | None = Field(None, max_length=NAME_MAX_CHARS,
                                description="name of a target to follow instead of goals")
-    radius: PositiveFloat = Field(0.15, description="collision radius, m (a Tello with guards)")
+    radius: Length = Field(0.15, description="collision radius, m (a Tello with guards)")
     tello: TelloLink | None = Field(None, description="the real drone, for fly")
     rigid_body: Annotated[int, Field(ge=0), BeforeValidator(_whole)] | None = Field(None, description="Motive rigid-body id")
 
@@ -292,7 +306,7 @@ class WaypointTarget(_Model):
 
     name: Name = Field(description="unique target name")
     kind: Literal["waypoints"]
-    points: tuple[Point, ...] = Field(min_length=1, description="path corners, m")
+    points: tuple[Point, ...] = Field(min_length=1, max_length=MAX_POINTS, description="path corners, m")
     speed: PositiveFloat = Field(description="m/s along the path")
     loop: Flag = Field(False, description="go back to the first point after the last one")
 
@@ -324,14 +338,14 @@ class SimConfig(_Model):
     mocap_latency_s: Number = Field(0.0, ge=0, le=1, description="age of the mocap pose the loop sees, s")
     substeps: Whole = Field(1, ge=1, le=100, description="physics steps per loop tick (the lag is integrated exactly over each)")
     seed: Whole = Field(0, description="seed of the noise generator (pgflow sim --seed overrides it)")
-    duration_s: PositiveFloat = Field(120.0, description="longest simulated flight (pgflow sim --duration overrides it), s")
+    duration_s: Number = Field(120.0, gt=0, le=3600, description="longest simulated flight (pgflow sim --duration overrides it), s")
     target_margin_m: Number = Field(0.5, ge=0, description="a random-walk target keeps this far from buildings and arena walls, m")
 
 
 class FlyConfig(_Model):
     """Real flights (`pgflow fly`): flight length, pre-flight checks and in-flight safety thresholds."""
 
-    duration_s: PositiveFloat = Field(120.0, description="longest flight (pgflow fly --duration overrides it); then all land, s")
+    duration_s: Number = Field(120.0, gt=0, le=3600, description="longest flight (pgflow fly --duration overrides it); then all land, s")
     mocap_hold_age_s: PositiveFloat = Field(0.2, description="a drone whose mocap pose is older than this holds (rc 0), s")
     mocap_land_age_s: PositiveFloat = Field(1.0, description="... and older than this lands, s (more than mocap_hold_age_s)")
     lost_landing_s: PositiveFloat = Field(5.0, description="a drone sent to land without mocap counts as down this long after, s")
@@ -364,11 +378,11 @@ class Scenario(_Model):
     name: Name = Field(description="scenario name (used in log folder names)")
     arena: Arena
     guidance: GuidanceConfig = GuidanceConfig()
-    buildings: tuple[Building, ...] = Field((), description="closed obstacles; ones that overlap or share a face are merged into one "
+    buildings: tuple[Building, ...] = Field((), max_length=MAX_BUILDINGS, description="closed obstacles; ones that overlap or share a face are merged into one "
                                                           "solid (with a warning); ones that touch only along an edge or at a "
                                                           "corner, or stand less than 1 cm apart, are refused")
-    drones: tuple[Drone, ...] = Field(min_length=1, description="the vehicles")
-    targets: tuple[Target, ...] = Field((), description="moving targets that drones can follow")
+    drones: tuple[Drone, ...] = Field(min_length=1, max_length=MAX_DRONES, description="the vehicles")
+    targets: tuple[Target, ...] = Field((), max_length=MAX_TARGETS, description="moving targets that drones can follow")
     sim: SimConfig = Field(SimConfig(), description="simulated drones for pgflow sim")
     fly: FlyConfig = Field(FlyConfig(), description="real flights: pre-flight checks and safety thresholds of pgflow fly")
     # internal, set by load_scenario: not a YAML key and not in the JSON Schema
