@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import trimesh
 
+from pgflow_cli.geometry.budget import check_budget, check_panels
 from pgflow_cli.geometry.remesh import finish
 from pgflow_cli.geometry.shapes import grown, min_thickness, shape_of
 from pgflow_cli.geometry.solid import GeometryError, effective_panel, touching, union
@@ -90,7 +91,8 @@ def scene_meshes(scenario: "Scenario", standoff_m: float = 0.0) -> tuple[Buildin
     ``TOUCH_TOLERANCE_M`` are united by a boolean union; a group that does not
     fuse into one solid raises :class:`GeometryError` naming its buildings.
     Results are in scenario order (a group at its first building) and cached
-    per scenario: treat the meshes as read-only.  With ``standoff_m`` > 0 the
+    per scenario: treat the meshes as read-only.  A scene over its panel budget
+    (:mod:`pgflow_cli.geometry.budget`) is refused before it is meshed.  With ``standoff_m`` > 0 the
     buildings are first :func:`grown` by it (the bodies guidance solves for,
     meshed at guidance.flow_panel_size where set); grown buildings that come
     to touch are fused like touching buildings.
@@ -98,6 +100,7 @@ def scene_meshes(scenario: "Scenario", standoff_m: float = 0.0) -> tuple[Buildin
     buildings = scenario.buildings
     guidance = scenario.guidance
     panel_size = (guidance.flow_panel_size or guidance.panel_size) if standoff_m > 0 else guidance.panel_size
+    check_budget(scenario, standoff_m)
     solids = [_world_solid(b, panel_size, scenario.base_dir, standoff_m) for b in buildings]
     parent = list(range(len(buildings)))
 
@@ -133,4 +136,5 @@ def scene_meshes(scenario: "Scenario", standoff_m: float = 0.0) -> tuple[Buildin
         log.debug("%s: %d triangles at panel %.3f m", what, len(mesh.faces), panel)
         out.append(BuildingMesh(names=names, shapes=tuple(buildings[i].shape for i in members),
                                 mesh=mesh, panel_size=panel, min_thickness=thickness))
+    check_panels(scenario, [len(solid.mesh.faces) for solid in out], [solid.names for solid in out], standoff_m)
     return tuple(out)

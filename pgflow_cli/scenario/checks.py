@@ -145,9 +145,11 @@ def _reference_problems(scenario: Scenario) -> list[Problem]:
                              f"{format_point(a.start)}: {gap:.2f} m apart, radii sum to {a.radius + b.radius:g} m"))
     for i, building in enumerate(scenario.buildings):
         if isinstance(building, MeshFile):
-            file = scenario.base_dir / building.file
-            if not file.is_file():
-                problems.append((("buildings", i, "file"), f"mesh file not found: {file}"))
+            from pgflow_cli.geometry.files import mesh_file_problem
+
+            problem = mesh_file_problem(scenario.base_dir / building.file)
+            if problem is not None:
+                problems.append((("buildings", i, "file"), problem))
     return problems
 
 
