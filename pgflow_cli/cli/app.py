@@ -9,7 +9,7 @@ from typer.core import TyperArgument, TyperCommand, TyperGroup
 
 from pgflow_cli import __version__
 from pgflow_cli.cli.bench import bench
-from pgflow_cli.cli.errors import EXIT_OK
+from pgflow_cli.cli.errors import EXIT_OK, guarded
 from pgflow_cli.cli.field import arena, fly, mocap
 from pgflow_cli.cli.flight import replay, sim
 from pgflow_cli.cli.scene import check, schema
@@ -92,4 +92,4 @@ for command in (check, schema, sim, replay, fly, mocap, arena, bench):
 
 
 def main() -> None:
-    app()
+    guarded(app)

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from pgflow_cli.cli.errors import EXIT_FLIGHT_FAILED, EXIT_OK, exit_on, fail, reason
+from pgflow_cli.cli.errors import EXIT_FLIGHT_FAILED, EXIT_OK, exit_on, fail, located, reason
 from pgflow_cli.cli.outputs import check_outputs
 from pgflow_cli.cli.progress import GUIDANCE_STAGE, FlightView, stage
 from pgflow_cli.cli.render import (fly_loop_summary, mocap_rows, mocap_table, plan_table, preflight_summary,
@@ -71,7 +71,7 @@ def fly(
     with exit_on(OSError, f"--out {out}: cannot write the log folders there: "):
         out.mkdir(parents=True, exist_ok=True)
     # the panel solve is factorized here, before anything takes off
-    with stage(errors, GUIDANCE_STAGE):
+    with exit_on(ValueError, describe=lambda exc: located(scenario, exc)), stage(errors, GUIDANCE_STAGE):
         guidance = Guidance.from_scenario(plan)
     mocap = plan.arena.mocap
     with exit_on(OSError, f"{scenario}: arena.mocap: cannot listen on {mocap.local} "

@@ -97,7 +97,10 @@ def check_outputs(*outputs: tuple[str, Kind, Path | None]) -> None:
     for option, kind, path in outputs:
         if path is None:
             continue
-        problem = output_problem(kind, Path(path))
+        try:
+            problem = output_problem(kind, Path(path))
+        except OSError as exc:     # a name too long for the file system, a loop of links
+            problem = exc.strerror or str(exc)
         if problem is not None:
             fail(f"{option} {path}: {'cannot write the log folders there: ' if kind == 'logs' else ''}{problem}")
 
