@@ -18,7 +18,7 @@ import numpy as np
 
 from pgflow_cli.contacts import contacts
 from pgflow_cli.loop import GUIDED_STATES, STATE_NAMES, State
-from pgflow_cli.logs import FlightLog, LogError
+from pgflow_cli.logs import FlightLog, FlightSetup, LogError
 
 if TYPE_CHECKING:
     from pgflow_cli.loop import GuidanceLaw
@@ -145,19 +145,19 @@ def resimulate(flight: FlightLog, guidance: "GuidanceLaw") -> Resimulation:
     return Resimulation(compared, worst, at, who)
 
 
-def stored_scenario(folder: Path) -> "Scenario":
-    """The resolved scenario of a log folder (validated as a model; meshes are not rebuilt)."""
-    import yaml
-    from pydantic import ValidationError
+def stored_scenario(folder: Path, setup: FlightSetup | None = None) -> "Scenario":
+    """The resolved scenario of a log folder, read with every scenario file's limits (meshes are not rebuilt).
 
-    from pgflow_cli.scenario.models import Scenario
+    With ``setup`` (the flight's, from meta.json) its drones must be the same drones, in the same order.
+    """
+    from pgflow_cli.scenario.load import ScenarioError, Source
 
     path = Path(folder) / "scenario.yaml"
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-        return Scenario.model_validate({**data, "base_dir": Path(folder)})
-    except OSError as exc:
-        raise LogError(f"{path}: cannot read: {exc.strerror}") from None
-    except (yaml.YAMLError, ValidationError, TypeError) as exc:
-        first = str(exc).splitlines()[0]
-        raise LogError(f"{path}: not a valid scenario ({first})") from None
+        scenario = Source.read(path).validate()
+    except ScenarioError as exc:
+        raise LogError(f"not a valid scenario: {exc}") from None
+    if setup is not None and tuple(drone.name for drone in scenario.drones) != setup.names:
+        raise LogError(f"{path}: its drones ({', '.join(d.name for d in scenario.drones)[:200]}) are not the "
+                       f"flight's ({', '.join(setup.names)[:200]}) in meta.json")
+    return scenario

@@ -8,7 +8,7 @@ from typing import Iterator, Optional
 
 import typer
 
-from pgflow_cli.cli.errors import EXIT_FLIGHT_FAILED, EXIT_OK, exit_on, fail, reason
+from pgflow_cli.cli.errors import EXIT_FLIGHT_FAILED, EXIT_OK, exit_on, fail, located, reason
 from pgflow_cli.cli.outputs import check_outputs, make_parent
 from pgflow_cli.cli.progress import GUIDANCE_STAGE, frame_bar, stage
 from pgflow_cli.cli.render import progress_bar, report_tables, resimulation, sim_timing
@@ -62,8 +62,8 @@ def sim(
     with exit_on(ScenarioError):
         with stage(errors, f"meshing {scenario}"):
             scene = load_scene(scenario)
-        with stage(errors, GUIDANCE_STAGE):
-            guidance = Guidance.from_scenario(scene.scenario)
+    with exit_on(ValueError, describe=lambda exc: located(scenario, exc)), stage(errors, GUIDANCE_STAGE):
+        guidance = Guidance.from_scenario(scene.scenario)
     total = scene.scenario.sim.duration_s if duration is None else duration
     progress = progress_bar("sim", errors)
     with exit_on((OSError, LogError), f"{out}: cannot write the log: "):
@@ -132,7 +132,7 @@ def replay(
     from pgflow_cli.report import flight_report, stored_scenario
     from pgflow_cli.report import resimulate as resimulate_flight
 
-    with exit_on(LogError):
+    with exit_on(LogError), exit_on(OSError, f"{log_csv}: cannot read it: "):
         flight = read_log(log_csv)
         meshes = read_meshes(flight.folder)
     for warning in flight.warnings:
@@ -144,7 +144,7 @@ def replay(
     scenario = None
     if plot is not None or animate is not None or resimulate:
         try:
-            scenario = stored_scenario(flight.folder)
+            scenario = stored_scenario(flight.folder, flight.setup)
         except LogError as exc:
             typer.echo(f"warning: {exc}", err=True)
     if plot is not None:
