@@ -4,7 +4,7 @@ Building a scene's solver (panel influence matrix, LU, inverse, compressed
 blocks) takes seconds; the result is fully determined by the building
 triangles and a few config values. :func:`cached` stores it under
 
-    cache_dir() / kind / key.pickle
+    cache_dir() / kind / key.npz
 
 so the next ``pgflow sim``, ``fly`` or ``replay`` of the same scene starts in
 milliseconds. ``key`` is normally a :func:`digest` of everything the build
@@ -17,10 +17,13 @@ The folder is :func:`cache_dir`: ``$PGFLOW_CACHE_DIR`` if set (an empty value
 or ``off`` turns caching off), else ``$XDG_CACHE_HOME/pgflow``, else
 ``~/.cache/pgflow``. Delete it at any time; entries are rebuilt on demand.
 
-Entries are pickles (highest protocol), read back with :mod:`pickle`, which
-can run code: that is acceptable because the folder is the user's own cache,
-written only by pgflow running as that user, like Python's ``__pycache__``.
-Do not point ``PGFLOW_CACHE_DIR`` at a folder that others can write.
+Entries hold numbers, never code: an ``.npz`` file (read with
+``allow_pickle=False``) of the object's arrays and a JSON layout of
+everything else (numbers, strings, tuples, lists, dicts, and objects of
+pgflow's own classes as their attributes, rebuilt without calling any code
+the file names: :mod:`pgflow_cli.cache_layout`).  A folder (the cache's or a
+kind's) or an entry that is not owned by this user or that others may
+write is refused with a warning, and the run goes on without the cache.
 
 The cache is best effort and never fails a run: an unreadable entry
 (truncated, corrupt, from another format) is logged and rebuilt, a failed
@@ -35,36 +38,41 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import logging
 import os
-import pickle
 import re
+import stat
 import sys
 import tempfile
 import time
+import zipfile
 from pathlib import Path
 from typing import Callable, TypeVar
 
 import numpy as np
 
 import pgflow_cli
+from pgflow_cli.cache_layout import LayoutError, from_layout, to_layout
 
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 
 # bump when the entry layout or the digest encoding changes: old entries are then never read
-FORMAT_VERSION = 1
-# a 1154-panel city scene's coupled solver pickles to 36 MiB: this keeps a dozen such scenes
+FORMAT_VERSION = 2
+# a 1154-panel city scene's coupled solver is 36 MiB: this keeps a dozen such scenes
 MAX_KIND_BYTES = 512 * 2**20
 # a write takes well under a second; a temporary file older than this is from a killed run
 STALE_TEMP_S = 3600.0
 
 ENV_VAR = "PGFLOW_CACHE_DIR"
 _OFF_VALUES = ("", "off")
-# every entry starts with these bytes: a file without them is not an entry of this format
-_HEADER = b"pgflow-cache\0" + FORMAT_VERSION.to_bytes(4, "little")
-_SUFFIX = ".pickle"
+_SUFFIX = ".npz"
+# the member of an entry that holds its layout (JSON, as uint8), beside the arrays a0, a1, ...
+_LAYOUT = "layout"
+# entries of format 1 were pickles: never read, deleted when their folder is tidied
+_OLD_SUFFIX = ".pickle"
 _TEMP_SUFFIX = ".tmp"
 # kinds and keys become file names: no separators, no hidden or relative names
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
@@ -163,18 +171,20 @@ def _chunk(h: "hashlib._Hash", tag: bytes, payload: "bytes | np.ndarray") -> Non
 
 
 def cached(kind: str, key: str, build: Callable[[], T]) -> T:
-    """The object stored under ``cache_dir()/kind/key.pickle``, or ``build()`` stored there.
+    """The object stored under ``cache_dir()/kind/key.npz``, or ``build()`` stored there.
 
     kind : the folder of one sort of object (``"guidance"``); each kind has
         its own size bound
     key : the entry's name, normally a :func:`digest` of all the build's inputs
-    build : makes the object when there is no readable entry; it must be
-        picklable to be stored (an unpicklable result is returned, not stored)
+    build : makes the object when there is no readable entry; it is stored when
+        :func:`~pgflow_cli.cache_layout.to_layout` can lay it out (else returned, not stored)
 
     A hit refreshes the entry's modification time (least recently used
     entries are evicted first). With caching off (:func:`cache_dir` None)
-    this is just ``build()``. Raises ValueError if kind or key is not a plain
-    file name (letters, digits, ``_ . -``, not starting with ``.``).
+    this is just ``build()``, and so it is when the cache folder or the
+    kind's folder is not this user's own or others may write it (warned).
+    Raises ValueError if kind or key is not a plain file name (letters,
+    digits, ``_ . -``, not starting with ``.``).
     """
     for label, name in (("kind", kind), ("key", key)):
         if not _NAME.fullmatch(name):
@@ -184,13 +194,20 @@ def cached(kind: str, key: str, build: Callable[[], T]) -> T:
         return build()
     folder = root / kind
     path = folder / f"{key}{_SUFFIX}"
+    for place in (root, folder):
+        doubt = untrusted(place)
+        if doubt:
+            log.warning("cache: not using %s: %s", place, doubt)
+            return build()
     found, obj = _load(path)
     if found:
         log.debug("cache hit: %s", path)
         return obj
     obj = build()
     try:
-        folder.mkdir(parents=True, exist_ok=True)
+        if not root.exists():
+            root.mkdir(parents=True, mode=0o700)
+        folder.mkdir(mode=0o700, exist_ok=True)
         _store(path, obj)
     except Exception as exc:
         log.warning("cache: cannot write %s (%s: %s); continuing without caching it",
@@ -201,27 +218,54 @@ def cached(kind: str, key: str, build: Callable[[], T]) -> T:
     return obj
 
 
+def untrusted(path: Path) -> str:
+    """Why ``path`` may not hold cache entries ("" when it may, or when it does not exist yet).
+
+    On POSIX it must be this user's own and writable by no one else (group or others); elsewhere
+    the platform's own folder permissions are left to decide.
+    """
+    if os.name != "posix":
+        return ""
+    try:
+        info = os.stat(path)
+    except (FileNotFoundError, NotADirectoryError):   # not there yet (writing it will say what stops it)
+        return ""
+    except OSError as exc:
+        return f"cannot check it ({exc})"
+    if info.st_uid != os.geteuid():
+        return f"owned by uid {info.st_uid}, not by this user (uid {os.geteuid()})"
+    if info.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        return f"others may write it (mode {stat.filemode(info.st_mode)})"
+    return ""
+
+
 def _load(path: Path) -> tuple[bool, object]:
     """(True, the stored object) if ``path`` is a readable entry, else (False, None).
 
     A missing file is a plain miss; anything else that stops the read is
     logged as a warning (the entry is then rebuilt and overwritten).
     """
+    if not path.exists():
+        return False, None
+    doubt = untrusted(path)
+    if doubt:
+        log.warning("cache: not reading %s: %s; rebuilding", path, doubt)
+        return False, None
     try:
-        data = path.read_bytes()
+        with np.load(path, allow_pickle=False) as entry:
+            arrays = {name: entry[name] for name in entry.files}
+        layout = json.loads(arrays.pop(_LAYOUT).tobytes().decode("utf-8"))
+        if not isinstance(layout, dict) or layout.get("format") != FORMAT_VERSION:
+            raise LayoutError(f"not an entry of format {FORMAT_VERSION}")
+        obj = from_layout(layout.get("object"), arrays)
     except FileNotFoundError:
         return False, None
     except OSError as exc:
         log.warning("cache: cannot read %s (%s); rebuilding", path, exc)
         return False, None
-    if not data.startswith(_HEADER):
-        log.warning("cache: %s is not a pgflow cache entry of format %d; rebuilding", path, FORMAT_VERSION)
-        return False, None
-    try:
-        obj = pickle.loads(memoryview(data)[len(_HEADER):])
-    except Exception as exc:
-        # unpickling a damaged file can raise nearly anything (EOFError, UnpicklingError, ValueError, ...)
-        log.warning("cache: %s is corrupt (%s: %s); rebuilding", path, type(exc).__name__, exc)
+    except (ValueError, KeyError, zipfile.BadZipFile, EOFError, RecursionError, UnicodeError) as exc:
+        # a damaged zip, a pickled member (refused), bad JSON, a layout naming what it may not
+        log.warning("cache: %s is not a readable entry (%s: %s); rebuilding", path, type(exc).__name__, exc)
         return False, None
     with contextlib.suppress(OSError):
         os.utime(path)
@@ -230,11 +274,14 @@ def _load(path: Path) -> tuple[bool, object]:
 
 def _store(path: Path, obj: object) -> None:
     """Write ``obj`` to ``path`` atomically: a temporary file in the same folder, then os.replace."""
+    arrays: list[np.ndarray] = []
+    layout = {"format": FORMAT_VERSION, "object": to_layout(obj, arrays)}
+    members = {f"a{k}": array for k, array in enumerate(arrays)}
+    members[_LAYOUT] = np.frombuffer(json.dumps(layout, separators=(",", ":")).encode("utf-8"), dtype=np.uint8)
     fd, temp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=_TEMP_SUFFIX)
     try:
         with os.fdopen(fd, "wb") as file:
-            file.write(_HEADER)
-            pickle.dump(obj, file, protocol=pickle.HIGHEST_PROTOCOL)
+            np.savez(file, **members)   # to_layout lets no object array through: nothing is pickled
         os.replace(temp, path)
     except BaseException:
         with contextlib.suppress(OSError):
@@ -247,7 +294,8 @@ def _evict(folder: Path, keep: Path) -> None:
 
     ``keep`` (the entry just written) is never deleted, so the folder may
     exceed the bound by that one entry. Temporary files older than
-    STALE_TEMP_S (left by killed runs) are deleted too. Entries that another
+    STALE_TEMP_S (left by killed runs) and entries of format 1 (pickles,
+    never read) are deleted too. Entries that another
     run deletes meanwhile are skipped.
     """
     now = time.time()
@@ -258,10 +306,12 @@ def _evict(folder: Path, keep: Path) -> None:
                 with contextlib.suppress(OSError):
                     if not item.is_file(follow_symlinks=False):
                         continue
-                    stat = item.stat(follow_symlinks=False)
+                    info = item.stat(follow_symlinks=False)
                     if item.name.endswith(_SUFFIX):
-                        entries.append((stat.st_mtime, stat.st_size, Path(item.path)))
-                    elif item.name.endswith(_TEMP_SUFFIX) and now - stat.st_mtime > STALE_TEMP_S:
+                        entries.append((info.st_mtime, info.st_size, Path(item.path)))
+                    elif item.name.endswith(_TEMP_SUFFIX) and now - info.st_mtime > STALE_TEMP_S:
+                        os.unlink(item.path)
+                    elif item.name.endswith(_OLD_SUFFIX):
                         os.unlink(item.path)
     except OSError as exc:
         log.warning("cache: cannot list %s (%s); not evicting", folder, exc)

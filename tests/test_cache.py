@@ -1,9 +1,12 @@
 """The on-disk cache: hits and misses, digest sensitivity, damaged entries, failed writes, the size bound."""
 
+import io
+import json
 import logging
 import os
 import pickle
 import shutil
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -61,7 +64,7 @@ def test_miss_then_hit_builds_once_and_returns_an_equal_object(root, caplog):
     assert first["calls"] == second["calls"] == 1
     assert same(first, second)
     assert second is not first
-    assert (root / KIND / f"{key}.pickle").is_file()
+    assert (root / KIND / f"{key}.npz").is_file()
     assert warnings_of(caplog) == []  # a plain miss is not worth a warning
 
 
@@ -79,20 +82,21 @@ def test_other_keys_and_kinds_are_separate_entries(root):
 def test_a_hit_refreshes_the_entry_time(root):
     key = digest("touch")
     cached(KIND, key, Builder())
-    path = root / KIND / f"{key}.pickle"
+    path = root / KIND / f"{key}.npz"
     os.utime(path, (1000.0, 1000.0))
     cached(KIND, key, Builder())
     assert path.stat().st_mtime > 1e9
 
 
-def test_entries_are_written_with_the_highest_pickle_protocol(root):
-    key = digest("protocol")
+def test_entries_are_numbers_only_npz_files(root):
+    key = digest("format")
     cached(KIND, key, Builder())
-    data = (root / KIND / f"{key}.pickle").read_bytes()
-    body = data[len(cache._HEADER):]
-    # a pickle of protocol >= 2 starts with PROTO (0x80) and the protocol number
-    assert data.startswith(cache._HEADER)
-    assert body[0] == 0x80 and body[1] == pickle.HIGHEST_PROTOCOL
+    with np.load(root / KIND / f"{key}.npz", allow_pickle=False) as entry:   # no member needs a pickle
+        members = {name: entry[name] for name in entry.files}
+    assert sorted(members) == ["a0", "a1", "a2", "a3", "a4", "layout"]
+    assert all(array.dtype.kind in "biufc" for array in members.values())
+    layout = json.loads(members["layout"].tobytes())
+    assert layout["format"] == cache.FORMAT_VERSION and layout["object"]["d"][4] == [{"s": "calls"}, {"i": "1"}]
 
 
 def test_bad_kind_or_key_is_refused(root):
@@ -265,23 +269,47 @@ def _truncated(data: bytes) -> bytes:
 
 
 def _flipped(data: bytes) -> bytes:
-    # the pickle's last opcode is STOP (b"."): replace it so the stream never ends properly
-    return data[:-1] + b"\xff"
+    # the zip's end-of-central-directory record is its last 22 bytes: break its signature
+    return data[:-22] + b"\xff" + data[-21:]
+
+
+def _members(data: bytes, **replaced: bytes) -> bytes:
+    """The entry ``data`` (an npz) with some members' .npy bytes replaced."""
+    out = io.BytesIO()
+    with zipfile.ZipFile(io.BytesIO(data)) as old, zipfile.ZipFile(out, "w") as new:
+        for name in old.namelist():
+            new.writestr(name, replaced.get(name.removesuffix(".npy"), old.read(name)))
+    return out.getvalue()
+
+
+def _npy(array: np.ndarray, allow_pickle: bool = False) -> bytes:
+    buffer = io.BytesIO()
+    np.save(buffer, array, allow_pickle=allow_pickle)
+    return buffer.getvalue()
+
+
+def _layout(obj: object) -> bytes:
+    return _npy(np.frombuffer(json.dumps(obj).encode(), dtype=np.uint8))
 
 
 @pytest.mark.parametrize("damage", [
     _truncated, _flipped, lambda data: b"", lambda data: b"not a cache entry at all",
-    lambda data: data[:len(cache._HEADER)],
-    # a well-formed pickle without the entry header (another format, or not ours)
+    # a well-formed pickle where the entry should be (format 1, or planted)
     lambda data: pickle.dumps({"calls": -1}),
-    # the header of another format version
-    lambda data: data.replace(cache._HEADER, cache._HEADER[:-4] + (cache.FORMAT_VERSION + 1).to_bytes(4, "little"), 1),
-], ids=["truncated", "bad-opcode", "empty", "garbage", "header-only", "foreign-pickle", "other-format"])
+    # a layout of another format version, one that is not JSON, one naming a class outside pgflow
+    lambda data: _members(data, layout=_layout({"format": cache.FORMAT_VERSION + 1, "object": None})),
+    lambda data: _members(data, layout=_npy(np.frombuffer(b"{not json", dtype=np.uint8))),
+    lambda data: _members(data, layout=_layout({"format": cache.FORMAT_VERSION,
+                                                "object": {"o": "os:system", "v": {}}})),
+    # an object array member (np.load would need a pickle to read it)
+    lambda data: _members(data, a0=_npy(np.array([{"calls": -1}], dtype=object), allow_pickle=True)),
+], ids=["truncated", "bad-zip", "empty", "garbage", "pickle", "other-format", "bad-json", "foreign-class",
+        "object-array"])
 def test_a_damaged_entry_is_rebuilt_and_overwritten(root, caplog, damage):
     build = Builder()
     key = digest("damaged")
     cached(KIND, key, build)
-    path = root / KIND / f"{key}.pickle"
+    path = root / KIND / f"{key}.npz"
     path.write_bytes(damage(path.read_bytes()))
     with caplog.at_level(logging.WARNING, logger="pgflow_cli.cache"):
         rebuilt = cached(KIND, key, build)
@@ -323,7 +351,7 @@ def test_a_cache_path_that_is_a_file_still_returns_the_object(tmp_path, monkeypa
     assert blocker.read_bytes() == b"x"
 
 
-def test_an_unpicklable_result_is_returned_and_leaves_no_file(root, caplog):
+def test_a_result_with_code_in_it_is_returned_and_leaves_no_file(root, caplog):
     def build():
         return {"weights": np.ones(3), "callback": lambda: None}
 
@@ -341,7 +369,7 @@ def test_writes_leave_no_temporary_files(root):
         cached(KIND, digest(k), Builder())
     cached(KIND, digest(0), Builder())
     names = sorted(p.name for p in (root / KIND).iterdir())
-    assert names == sorted(f"{digest(k)}.pickle" for k in range(4))
+    assert names == sorted(f"{digest(k)}.npz" for k in range(4))
 
 
 def test_stale_temporary_files_are_removed_and_fresh_ones_kept(root):
@@ -359,7 +387,7 @@ def test_stale_temporary_files_are_removed_and_fresh_ones_kept(root):
 def test_the_size_bound_evicts_the_least_recently_used_entries(root, monkeypatch):
     build = Builder(payload_bytes=4000)
     keys = {name: digest(name) for name in "abcde"}
-    paths = {name: root / KIND / f"{key}.pickle" for name, key in keys.items()}
+    paths = {name: root / KIND / f"{key}.npz" for name, key in keys.items()}
     for name in "abc":
         cached(KIND, keys[name], build)
     entry = paths["a"].stat().st_size
@@ -397,3 +425,81 @@ def test_the_suite_caches_in_a_private_temporary_folder(tmp_path_factory):
     # set by the session fixture in conftest.py: no test writes to the user's home cache
     assert cache_dir() is not None
     assert tmp_path_factory.getbasetemp() in cache_dir().parents
+
+
+# ------------------------------------------------------------------ no code from the cache folder
+
+class Planted:
+    """A pickle that runs code when it is loaded: it writes the file it names."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.write_text, (self.marker, "the planted pickle ran"))
+
+
+def test_a_planted_pickle_never_runs(root, tmp_path, caplog):
+    marker = tmp_path / "ran.txt"
+    key = digest("planted")
+    (root / KIND).mkdir(parents=True, mode=0o700)
+    root.chmod(0o700)
+    format_1 = b"pgflow-cache\0" + (1).to_bytes(4, "little")     # the header format 1 entries began with
+    for name in (f"{key}.npz", f"{key}.pickle"):        # where an entry is read, and where format 1 kept it
+        (root / KIND / name).write_bytes(format_1 + pickle.dumps(Planted(marker)))
+    build = Builder()
+    with caplog.at_level(logging.WARNING, logger="pgflow_cli.cache"):
+        obj = cached(KIND, key, build)
+    assert not marker.exists() and build.calls == 1 and obj["calls"] == 1
+    assert any("not a readable entry" in m for m in warnings_of(caplog))
+    assert not (root / KIND / f"{key}.pickle").exists()      # format 1 entries are tidied away, never read
+    assert cached(KIND, key, build)["calls"] == 1 and not marker.exists()
+
+
+@pytest.mark.skipif(os.name != "posix", reason="POSIX owners and modes")
+@pytest.mark.parametrize("where", ["root", "kind", "entry"])
+def test_a_folder_or_entry_others_may_write_is_not_used(root, caplog, where):
+    build = Builder()
+    key = digest("shared")
+    cached(KIND, key, build)
+    place = {"root": root, "kind": root / KIND, "entry": root / KIND / f"{key}.npz"}[where]
+    place.chmod(place.stat().st_mode | 0o022)
+    with caplog.at_level(logging.WARNING, logger="pgflow_cli.cache"):
+        again = cached(KIND, key, build)
+    assert build.calls == 2 and again["calls"] == 2
+    assert any(str(place) in m and "others may write it" in m for m in warnings_of(caplog))
+
+
+@pytest.mark.skipif(os.name != "posix", reason="POSIX owners and modes")
+def test_a_folder_owned_by_someone_else_is_not_used(root, caplog, monkeypatch):
+    build = Builder()
+    cached(KIND, digest("theirs"), build)
+    owner = root.stat().st_uid
+    monkeypatch.setattr(os, "geteuid", lambda: owner + 1)     # as seen by another user
+    with caplog.at_level(logging.WARNING, logger="pgflow_cli.cache"):
+        assert cached(KIND, digest("theirs"), build)["calls"] == 2
+    assert any(f"owned by uid {owner}" in m for m in warnings_of(caplog))
+
+
+def test_a_new_cache_folder_is_the_users_alone(root):
+    cached(KIND, digest("new"), Builder())
+    if os.name == "posix":
+        assert root.stat().st_mode & 0o777 == 0o700 and (root / KIND).stat().st_mode & 0o777 == 0o700
+
+
+@pytest.mark.parametrize("solver", ["exact", "coupled", "scale"])
+def test_every_guidance_response_reads_back_from_numbers_and_flies_alike(root, solver):
+    from pgflow_cli.guidance import Guidance
+    from pgflow_cli.scenario import load_scenario
+
+    plan = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "paper_s1_hexagon.yaml")
+    plan = plan.model_copy(update={"guidance": plan.guidance.model_copy(update={"solver": solver})})
+    built = Guidance.from_scenario(plan)
+    entries = list((root / "guidance").iterdir())
+    assert len(entries) == 1 and entries[0].suffix == ".npz"
+    stamp = entries[0].stat().st_mtime_ns
+    os.utime(entries[0], ns=(stamp - 10**9, stamp - 10**9))
+    read = Guidance.from_scenario(plan)
+    assert entries[0].stat().st_mtime_ns > stamp - 10**9          # it was read (a hit refreshes the time)
+    positions, goals = np.array([[-3.0, 2.0, 1.0], [3.0, 2.2, 1.2]]), np.array([[3.0, 2.0, 1.0], [-3.0, 2.0, 1.0]])
+    np.testing.assert_array_equal(read.commands(positions, goals), built.commands(positions, goals))

@@ -386,13 +386,13 @@ def test_the_solver_is_cached_on_disk_per_scene_and_config(tmp_path, monkeypatch
     x = np.array([[-1.4, 0.1, 0.6]])
     goals = np.array([[3.0, 0.0, 0.6]])
     first = Guidance.from_scenario(scenario).commands(x, goals)
-    entries = sorted((tmp_path / "guidance").glob("*.pickle"))
+    entries = sorted((tmp_path / "guidance").glob("*.npz"))
     assert len(entries) == 1
     again = Guidance.from_scenario(scenario)
     np.testing.assert_array_equal(again.commands(x, goals), first)        # a hit answers bit for bit the same
-    assert sorted((tmp_path / "guidance").glob("*.pickle")) == entries
+    assert sorted((tmp_path / "guidance").glob("*.npz")) == entries
     Guidance.from_scenario(_one_box_scenario(solver="coupled", ground=False))
-    assert len(list((tmp_path / "guidance").glob("*.pickle"))) == 2       # another config, another entry
+    assert len(list((tmp_path / "guidance").glob("*.npz"))) == 2       # another config, another entry
     monkeypatch.setenv("PGFLOW_CACHE_DIR", "off")
     np.testing.assert_array_equal(Guidance.from_scenario(scenario).commands(x, goals), first)
 
