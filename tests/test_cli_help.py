@@ -40,7 +40,7 @@ def _help(*args: str, width: int = 80) -> str:
 
 
 def test_the_command_list_is_the_one_the_readme_documents():
-    assert list(COMMANDS) == ["check", "schema", "sim", "replay", "fly", "mocap", "arena", "bench"]
+    assert list(COMMANDS) == ["check", "schema", "sim", "replay", "sweep", "fly", "mocap", "arena", "bench"]
 
 
 def test_dash_h_is_help_for_the_app_and_every_command():

@@ -13,6 +13,7 @@ from pgflow_cli.cli.errors import EXIT_OK, guarded
 from pgflow_cli.cli.field import arena, fly, mocap
 from pgflow_cli.cli.flight import replay, sim
 from pgflow_cli.cli.scene import check, schema
+from pgflow_cli.cli.sweep import sweep
 
 #: Every command, and the app itself, answers -h as well as --help.
 CONTEXT = {"help_option_names": ["-h", "--help"]}
@@ -87,7 +88,7 @@ def _root(
     """3D PGFlow potential-flow guidance for drone swarms."""
 
 
-for command in (check, schema, sim, replay, fly, mocap, arena, bench):
+for command in (check, schema, sim, replay, sweep, fly, mocap, arena, bench):
     app.command(cls=Command, context_settings=CONTEXT)(command)
 
 

@@ -292,3 +292,38 @@ def bench_tables(report) -> list:
                            f"{r.mean_angle_deg:.3f}")
         tables.append(errors)
     return tables
+
+
+# ------------------------------------------------------------------ sweep
+
+def sweep_bar(console):
+    """The bar of a sweep in progress on ``console`` (stderr): runs done of all, runs not clean so far, ETA."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    return Progress(TextColumn("sweep {task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TextColumn("{task.fields[failed]} not clean"), TimeRemainingColumn(),
+                    console=console, transient=True, disable=not console.is_terminal)
+
+
+def sweep_table(name: str, summaries, grid_keys):
+    """The table of a sweep: a row per cell (its grid values, clean rate with its 95 % interval, medians)."""
+    import math
+
+    from pgflow_cli.scenario.load import show
+
+    def metres(value: float) -> str:
+        return "-" if not math.isfinite(value) else f"{value:.2f}"
+
+    table = _table(f"sweep {name}", caption="clean: 95 % Wilson interval; m and s: medians over the runs")
+    table.add_column("cell", justify="right")
+    for key in grid_keys:
+        table.add_column(key, overflow="fold")
+    for header in ("clean", "95 %", "refused", "goal s", "sep m", "clear m", "wall s"):
+        table.add_column(header, justify="right")
+    for cell in summaries:
+        low, high = cell.interval
+        table.add_row(str(cell.cell), *(show(cell.grid[key]) for key in grid_keys), f"{cell.clean}/{cell.runs}",
+                      f"{100 * low:.0f}-{100 * high:.0f} %", str(cell.refused) if cell.refused else "",
+                      metres(cell.time_to_last_goal_s).replace(".00", ".0") if math.isfinite(cell.time_to_last_goal_s)
+                      else "-", metres(cell.min_separation_m), metres(cell.min_clearance_m), f"{cell.wall_s:.2f}")
+    return table

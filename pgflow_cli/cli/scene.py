@@ -44,10 +44,17 @@ def check(
     console.print(f"[green]valid[/]: {scenario} ({len(scene.warnings)} warnings)", highlight=False)
 
 
-def schema() -> None:
+def schema(
+    sweep: bool = typer.Option(False, "--sweep", help="the schema of a sweep file (pgflow sweep) instead"),
+) -> None:
     """Print the scenario JSON Schema, for editors: pgflow schema > pgflow.schema.json"""
     import json
 
+    if sweep:
+        from pgflow_cli.sweep.spec import sweep_json_schema
+
+        typer.echo(json.dumps(sweep_json_schema(), indent=2))
+        return
     from pgflow_cli.scenario import scenario_json_schema
 
     typer.echo(json.dumps(scenario_json_schema(), indent=2))

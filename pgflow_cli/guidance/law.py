@@ -30,7 +30,7 @@ capped by :mod:`pgflow_cli.guidance.build`, which holds those effects.
 from __future__ import annotations
 
 import logging
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
@@ -206,11 +206,14 @@ class Guidance:
                   "on" if config.ground else "off")
 
     @classmethod
-    def from_scenario(cls, scenario: "Scenario") -> "Guidance":
-        """The guidance law of a scenario: its buildings' meshes, its drones' radii, its ``guidance:``."""
+    def from_scenario(cls, scenario: "Scenario", grown: Sequence | None = None) -> "Guidance":
+        """The guidance law of a scenario: its buildings' meshes, its drones' radii, its ``guidance:``.
+
+        ``grown`` are its buildings grown by the standoff (``Scene.guidance_meshes``), meshed here if None.
+        """
         from pgflow_cli.geometry import scene_meshes
 
-        meshes = scene_meshes(scenario, standoff(scenario))
+        meshes = scene_meshes(scenario, standoff(scenario)) if grown is None else grown
         triangles = (np.concatenate([m.mesh.triangles for m in meshes]) if meshes
                      else np.zeros((0, 3, 3)))
         return cls(triangles, scenario.guidance, np.array([d.radius for d in scenario.drones]),

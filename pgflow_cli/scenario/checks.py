@@ -14,7 +14,7 @@ import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterable
+from typing import TYPE_CHECKING, Any, Callable, Iterable
 
 from pgflow_cli.scenario.load import (Loc, Problem, ScenarioWarning, Source, did_you_mean, format_point, key_path,
                                       show)
@@ -54,10 +54,15 @@ def load_scenario(path: str | Path) -> Scenario:
 
 def load_scene(path: str | Path) -> Scene:
     """Like :func:`load_scenario`, also returning the meshes it built and the warnings."""
-    source = Source.read(Path(path))
+    return scene_of(Source.read(Path(path)))
+
+
+def scene_of(source: Source, build: Callable[[Scenario], tuple[tuple, tuple]] | None = None) -> Scene:
+    """:func:`load_scene` of a read (or built) ``source``; ``build`` makes (meshes, grown meshes) of its
+    scenario in place of meshing it again (a sweep's worker keeps the meshes of a scene it flew before)."""
     scenario = source.validate()
     source.raise_first(_reference_problems(scenario))
-    meshes, grown = _build_meshes(source, scenario)
+    meshes, grown = _build_meshes(source, scenario, build)
     source.raise_first(_clearance_problems(scenario, meshes))
     warnings = tuple(source.warning(loc, message) for loc, message in _risks(scenario, meshes, grown))
     log.debug("%s: %d buildings in %d solids, %d drones, %d warnings", source.path, len(scenario.buildings),
@@ -65,11 +70,14 @@ def load_scene(path: str | Path) -> Scene:
     return Scene(scenario, meshes, warnings, grown)
 
 
-def _build_meshes(source: Source, scenario: Scenario) -> tuple[tuple[BuildingMesh, ...], tuple[BuildingMesh, ...]]:
+def _build_meshes(source: Source, scenario: Scenario, build: Callable | None = None,
+                  ) -> tuple[tuple[BuildingMesh, ...], tuple[BuildingMesh, ...]]:
     """(the buildings' meshes, the grown bodies' meshes guidance solves for); openings must stay open."""
     from pgflow_cli import geometry
 
     try:
+        if build is not None:
+            return build(scenario)
         meshes = geometry.scene_meshes(scenario)
         grown = geometry.scene_meshes(scenario, standoff(scenario)) if scenario.buildings else ()
         return meshes, grown

@@ -188,10 +188,15 @@ class Source:
         self.data = data
 
     @classmethod
-    def read(cls, path: Path) -> Source:
+    def read(cls, path: Path, what: str = "name, arena and drones") -> Source:
+        return cls.parse(path, _read_text(path), what)
+
+    @classmethod
+    def parse(cls, path: Path, text: str, what: str = "name, arena and drones") -> Source:
+        """The source of YAML ``text`` read from ``path`` (or built for it: a sweep's varied scenario);
+        ``what`` names the keys a file that is no mapping lacks."""
         import yaml
 
-        text = _read_text(path)
         loader = None
         try:
             loader = yaml_loader()(text)
@@ -216,7 +221,7 @@ class Source:
         if not isinstance(data, dict):
             line = root.start_mark.line + 1 if root is not None else 1
             got = "an empty file" if data is None else f"{show(data)}"
-            raise ScenarioError(_located(path, line, "", f"expected a mapping with name, arena and drones, got {got}"),
+            raise ScenarioError(_located(path, line, "", f"expected a mapping with {what}, got {got}"),
                                 path=path, line=line)
         return cls(path, root, data)
 
@@ -268,20 +273,21 @@ class Source:
 
     # -- the checks
 
-    def validate(self) -> Scenario:
-        """The typed scenario; raises for the first schema problem (the models' own rules included)."""
+    def validate(self, model: type[BaseModel] = Scenario) -> Any:
+        """The typed file (a :class:`Scenario`, or another ``model`` with a ``base_dir`` field, like a sweep's);
+        raises for the first schema problem (the models' own rules included)."""
         from pydantic import ValidationError
 
         problems: list[Problem] = []
         if "base_dir" in self.data:
-            problems.append((("base_dir",), _unknown_key("base_dir", _field_names(()))))
-        scenario = None
+            problems.append((("base_dir",), _unknown_key("base_dir", _field_names((), model))))
+        typed = None
         try:
-            scenario = Scenario.model_validate({**self.data, "base_dir": self.path.resolve().parent})
+            typed = model.model_validate({**self.data, "base_dir": self.path.resolve().parent})
         except ValidationError as exc:
-            problems += [_pydantic_problem(error) for error in _root_causes(exc.errors())]
+            problems += [_pydantic_problem(error, model) for error in _root_causes(exc.errors())]
         self.raise_first(problems)
-        return scenario
+        return typed
 
 
 # ------------------------------------------------------------- pydantic errors
@@ -299,17 +305,17 @@ def _root_causes(errors: list[dict]) -> list[dict]:
             and not (error["type"] == "missing" and loc[:-1] in misspelt_in)]
 
 
-def _options(annotation: Any) -> list:
+def type_options(annotation: Any) -> list:
     """The concrete types an annotation allows (Annotated, Optional and unions unwrapped)."""
     origin = get_origin(annotation)
     if origin is Annotated:
-        return _options(get_args(annotation)[0])
+        return type_options(get_args(annotation)[0])
     if origin is Union or origin is types.UnionType:
-        return [option for arg in get_args(annotation) for option in _options(arg)]
+        return [option for arg in get_args(annotation) for option in type_options(arg)]
     return [] if annotation is type(None) else [annotation]
 
 
-def _is_model(option: Any) -> bool:
+def is_model(option: Any) -> bool:
     return isinstance(option, type) and issubclass(option, BaseModel)
 
 
@@ -319,34 +325,36 @@ def _tags(model: type[BaseModel]) -> set[str]:
             for value in get_args(field.annotation)}
 
 
-def _types_at(loc: Loc) -> list:
-    """The types that a pydantic loc (tags included) may hold."""
-    options: list = [Scenario]
+def _types_at(loc: Loc, root: type[BaseModel] = Scenario) -> list:
+    """The types that a pydantic loc (tags included) of a ``root`` model may hold."""
+    options: list = [root]
     for element in loc:
         following: list = []
         for option in options:
-            if _is_model(option):
+            if is_model(option):
                 if element in option.model_fields:
-                    following += _options(option.model_fields[element].annotation)
+                    following += type_options(option.model_fields[element].annotation)
                 elif element in _tags(option):
                     following.append(option)
+            elif get_origin(option) is dict:   # a sweep's vary: any key
+                following += type_options(get_args(option)[1])
             elif get_origin(option) is tuple and isinstance(element, int):
                 args = get_args(option)
                 if len(args) == 2 and args[1] is Ellipsis:
-                    following += _options(args[0])
+                    following += type_options(args[0])
                 elif element < len(args):
-                    following += _options(args[element])
+                    following += type_options(args[element])
         options = following
     return options
 
 
-def _field_names(loc: Loc) -> list[str]:
-    names = {name for option in _types_at(loc) if _is_model(option) for name in option.model_fields}
+def _field_names(loc: Loc, root: type[BaseModel] = Scenario) -> list[str]:
+    names = {name for option in _types_at(loc, root) if is_model(option) for name in option.model_fields}
     return sorted(names - {"base_dir"})
 
 
-def _fixed_length(loc: Loc) -> int | None:
-    lengths = {len(get_args(option)) for option in _types_at(loc)
+def _fixed_length(loc: Loc, root: type[BaseModel]) -> int | None:
+    lengths = {len(get_args(option)) for option in _types_at(loc, root)
                if get_origin(option) is tuple and Ellipsis not in get_args(option)}
     return lengths.pop() if len(lengths) == 1 else None
 
@@ -412,27 +420,27 @@ def _is_number_text(value: Any) -> bool:
     return isinstance(value, str) and _NUMBER_TEXT.fullmatch(value.strip()) is not None
 
 
-def _pydantic_problem(error: dict) -> Problem:
-    """One pydantic error as (loc, readable message)."""
+def _pydantic_problem(error: dict, root: type[BaseModel]) -> Problem:
+    """One pydantic error of a ``root`` model as (loc, readable message)."""
     kind, loc = error["type"], tuple(error["loc"])
     ctx, got = error.get("ctx") or {}, error.get("input")
     if kind == "extra_forbidden":
-        return loc, _unknown_key(loc[-1], _field_names(loc[:-1]))
+        return loc, _unknown_key(loc[-1], _field_names(loc[:-1], root))
     if kind in ("union_tag_invalid", "union_tag_not_found"):
         key = str(ctx.get("discriminator", "")).strip("'\"")
-        tags = sorted(tag for option in _types_at(loc) if _is_model(option) for tag in _tags(option))
+        tags = sorted(tag for option in _types_at(loc, root) if is_model(option) for tag in _tags(option))
         if kind == "union_tag_not_found":
             return (*loc, key), f"required key missing: one of {', '.join(tags)}"
         return (*loc, key), f"unknown {key} {ctx.get('tag')!r}{did_you_mean(ctx.get('tag'), tags)} " \
                             f"(expected one of: {', '.join(tags)})"
     if kind == "missing":
         if loc and isinstance(loc[-1], int):
-            return loc[:-1], f"expected {_fixed_length(loc[:-1]) or 'more'} values, got {len(got)}: {show(got)}"
+            return loc[:-1], f"expected {_fixed_length(loc[:-1], root) or 'more'} values, got {len(got)}: {show(got)}"
         return loc, "required key missing"
     if kind == "string_too_long" or (kind == "too_long" and isinstance(got, str)):
         return loc, f"must be at most {ctx.get('max_length')} characters, got {len(got)}: {show(got)}"
     if kind in ("too_short", "too_long"):
-        fixed = _fixed_length(loc)
+        fixed = _fixed_length(loc, root)
         count = ctx.get("actual_length")
         if fixed is not None:
             return loc, f"expected {fixed} values, got {count}: {show(got)}"
