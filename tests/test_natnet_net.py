@@ -187,14 +187,18 @@ def test_untracked_frames_do_not_move_the_pose():
 def test_bad_packets_are_counted_and_the_receiver_survives():
     with MotiveServer(SERVER, _Poses(), natnet_version=(3, 0), command_port=0, rate_hz=RATE_HZ) as server, \
             NatNetClient(SERVER, local=CLIENT, multicast=False, command_port=server.command_port) as client, \
-            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger:
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as garbled:
         assert client.wait_for_frames(5, 1.5)
         stranger.bind((STRANGER, 0))
+        garbled.bind((SERVER, 0))           # from the server's address: read, and found bad
         bad = [b"", b"\x07", b"\x07\x00\xff\xff", b"\x07\x00\x08\x00\x01\x00\x00\x00\xff\xff\xff\x7f",
                b"\x05\x00\x04\x00\xff\xff\xff\xff"]
         for packet in bad:
-            stranger.sendto(packet, client.local_address)
+            garbled.sendto(packet, client.local_address)
+            stranger.sendto(packet, client.local_address)     # from anywhere else: dropped unread
         assert _wait_until(lambda: client.stats().decode_errors == len(bad), 1.0), client.stats()
+        assert client.stats().foreign_packets == len(bad)
         assert client.wait_for_frames(10, 1.0) and client.running
         assert client.latest()[1].tracking_valid
         assert server.clients == (client.local_address,)

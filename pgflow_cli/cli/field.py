@@ -74,7 +74,8 @@ def fly(
     with exit_on(ValueError, describe=lambda exc: located(scenario, exc)), stage(errors, GUIDANCE_STAGE):
         guidance = Guidance.from_scenario(plan)
     mocap = plan.arena.mocap
-    with exit_on(OSError, f"{scenario}: arena.mocap: cannot listen on {mocap.local} "
+    listen = mocap.local if "local" in mocap.model_fields_set else f"the address routed to {mocap.server}"
+    with exit_on(OSError, f"{scenario}: arena.mocap: cannot listen on {listen} "
                           f"({describe_stream(mocap.multicast, mocap.group)}): "):
         client = NatNetClient.from_mocap(mocap)
     fleet = None
@@ -173,6 +174,7 @@ def mocap(
     from rich.console import Console
     from rich.live import Live
 
+    from pgflow_cli.mocap import mocap_counters
     from pgflow_cli.natnet import NatNetClient, describe_stream
     from pgflow_cli.scenario import Mocap
 
@@ -182,7 +184,8 @@ def mocap(
         plan = _load_scene(scenario).scenario
         drones = {d.rigid_body: d.name for d in plan.drones if d.rigid_body is not None}
         if plan.arena.mocap is not None:
-            settings = plan.arena.mocap.model_dump()
+            # a local address the scenario did not name is routed to, never every interface (NatNetClient.from_mocap)
+            settings = plan.arena.mocap.model_dump(include=plan.arena.mocap.model_fields_set | {"server"})
     overrides = {"server": server, "local": local, "multicast": multicast, "up_axis": up_axis,
                  "command_port": command_port, "data_port": data_port}
     settings.update({key: value for key, value in overrides.items() if value is not None})
@@ -191,7 +194,8 @@ def mocap(
     with exit_on(ValidationError, "mocap: ", describe=_option_problem):
         link = Mocap(**settings)
     where = f"{link.server}:{link.command_port} ({describe_stream(link.multicast, link.group)})"
-    with exit_on(OSError, f"mocap: cannot listen on {link.local} for {where}: "):
+    listen = link.local if "local" in link.model_fields_set else f"the address routed to {link.server}"
+    with exit_on(OSError, f"mocap: cannot listen on {listen} for {where}: "):
         client = NatNetClient.from_mocap(link)
     screen = Console(stderr=as_json)
     live = Live(console=screen, auto_refresh=False, transient=as_json) if screen.is_terminal else None
@@ -222,6 +226,10 @@ def mocap(
     missing = sorted(set(drones) - {row["id"] for row in rows})
     for body in missing:
         typer.echo(f"warning: {drones[body]}'s rigid body {body} is not streamed", err=True)
+    counts = mocap_counters(stats)
+    typer.echo(f"mocap: listened on {client.local_address[0]}: {counts['frames']} frames; dropped "
+               f"{counts['foreign_packets']} datagrams from other hosts, {counts['decode_errors']} undecodable, "
+               f"{counts['invalid_samples']} invalid samples", err=True)
     if as_json:
         typer.echo(json.dumps(rows))
     elif live is None:

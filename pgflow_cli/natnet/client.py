@@ -20,8 +20,8 @@ from .encode import encode_connect, encode_request, encoder_version
 from .frames import check_up_axis, motive_to_enu, yaw_from_quaternion
 from .messages import (DEFAULT_COMMAND_PORT, DEFAULT_DATA_PORT, DEFAULT_MULTICAST_GROUP, FrameOfData, MessageId,
                        ModelDefinitions, NatNetDecodeError, NatNetVersion, ServerInfo, checked_version)
-from .udp import (DECODE_ERROR_LOG_EVERY, JOIN_TIMEOUT_S, MAX_DATAGRAM, POLL_S, describe_stream, send_datagram,
-                  udp_socket)
+from .udp import (DECODE_ERROR_LOG_EVERY, JOIN_TIMEOUT_S, MAX_DATAGRAM, POLL_S, describe_stream, route_local,
+                  send_datagram, udp_socket)
 
 if TYPE_CHECKING:
     from pgflow_cli.scenario.models import Mocap
@@ -70,6 +70,7 @@ class ClientStats:
     frames_without_version: int
     decode_errors: int
     invalid_samples: int             # rigid-body samples flagged tracked with a non-finite pose, dropped
+    foreign_packets: int             # datagrams from any address but the configured server's, dropped unread
     last_frame_number: int | None
     last_frame_monotonic: float
     frame_rate_hz: float
@@ -115,8 +116,11 @@ class NatNetClient:
     (to learn the NatNet version and body names); frames arrive on a socket
     bound to ``(group, data_port)`` that joined ``group`` on the interface
     ``local``.  Frames are decoded once SERVERINFO gave the version, unless
-    ``natnet_version`` forces one.  A bad packet is counted and logged; it
-    never stops the receiver.  Starts on construction; ``close()`` stops it.
+    ``natnet_version`` forces one.  Only Motive is trusted: a datagram whose
+    source address is not ``server`` (on either socket) is counted in
+    ``foreign_packets`` and dropped unread.  A bad packet is counted and
+    logged; it never stops the receiver.  Starts on construction; ``close()``
+    stops it.
     """
 
     def __init__(self, server: str, *, local: str = "0.0.0.0", multicast: bool = True,
@@ -144,6 +148,7 @@ class NatNetClient:
         self._frames_without_version = 0
         self._decode_errors = 0
         self._invalid_samples = 0
+        self._foreign_packets = 0
         self._last_frame_number: int | None = None
         self._last_frame_monotonic = math.nan
         self._model_wanted = True
@@ -175,8 +180,13 @@ class NatNetClient:
 
     @classmethod
     def from_mocap(cls, mocap: Mocap, **overrides) -> NatNetClient:
-        """A client for a scenario's ``arena.mocap`` block (keywords override it)."""
-        settings = dict(server=mocap.server, local=mocap.local, multicast=mocap.multicast, group=mocap.group,
+        """A client for a scenario's ``arena.mocap`` block (keywords override it).
+
+        A block that does not name ``local`` listens on the address the OS routes to the server from, never
+        on every interface (0.0.0.0 only when asked for by name); OSError when there is no route.
+        """
+        local = mocap.local if "local" in mocap.model_fields_set else route_local(mocap.server, mocap.command_port)
+        settings = dict(server=mocap.server, local=local, multicast=mocap.multicast, group=mocap.group,
                         command_port=mocap.command_port, data_port=mocap.data_port, up_axis=mocap.up_axis)
         settings.update(overrides)
         return cls(**settings)
@@ -210,7 +220,7 @@ class NatNetClient:
     def stats(self) -> ClientStats:
         with self._lock:
             return ClientStats(self._frames_received, self._frames_without_version, self._decode_errors,
-                               self._invalid_samples, self._last_frame_number, self._last_frame_monotonic,
+                               self._invalid_samples, self._foreign_packets, self._last_frame_number, self._last_frame_monotonic,
                                self._frame_rate.rate_hz(time.monotonic()))
 
     def latest(self) -> dict[int, RigidBodyPose]:
@@ -301,15 +311,24 @@ class NatNetClient:
             send_datagram(self._command, encode_request(MessageId.REQUEST_MODELDEF), self._server)
 
     def _drain(self, sock: socket.socket) -> None:
+        server = self._server[0]
         for _ in range(_MAX_DRAIN):
             try:
-                packet = sock.recv(MAX_DATAGRAM)
+                packet, (source, _) = sock.recvfrom(MAX_DATAGRAM)
             except BlockingIOError:
                 return
             except OSError as exc:
                 # e.g. ECONNREFUSED from an ICMP reply while the server is not up yet.
                 log.debug("client socket: %s", exc)
                 return
+            if source != server:   # a spoofed pose from another host must never reach a drone
+                with self._lock:
+                    self._foreign_packets += 1
+                    foreign = self._foreign_packets
+                if foreign % DECODE_ERROR_LOG_EVERY == 1:
+                    log.warning("NatNet client: dropped a datagram from %s, not the server %s (%d so far)",
+                                source, server, foreign)
+                continue
             try:
                 self._handle(packet, time.monotonic())
             except NatNetDecodeError as exc:

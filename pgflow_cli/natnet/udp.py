@@ -40,6 +40,16 @@ def send_datagram(sock: socket.socket, packet: bytes, address: tuple[str, int]) 
         return False
 
 
+def route_local(server: str, port: int) -> str:
+    """This computer's address that the OS would send to ``server`` from (a routing look-up: nothing is sent).
+
+    Raises OSError when there is no route to ``server``.
+    """
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.connect((server, int(port)))
+        return probe.getsockname()[0]
+
+
 def describe_stream(multicast: bool, group: str, data_port: int | None = None) -> str:
     """How frames travel, in logs and messages: ``unicast``, or ``multicast GROUP`` (``:PORT`` when given)."""
     if not multicast:
