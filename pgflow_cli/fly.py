@@ -41,11 +41,12 @@ from pgflow_cli.loop import Event, GuidanceLaw, LoopResult, State, TickRecord, W
 from pgflow_cli.missions import MissionConfig
 from pgflow_cli.mocap import MocapPoses, MocapSample, mocap_counters, sample_bodies
 from pgflow_cli.natnet import describe_stream
-from pgflow_cli.run import open_log, prepare, scenario_loop
+from pgflow_cli.run import open_log, prepare, scenario_loop, viewed
 from pgflow_cli.safety import (EmergencyStop, FlightInterrupts, Geofence, LandSwitch, MocapWatchdog, PreflightRefused,
                                ProximityAlarm, Refusal, TickClearance, check_batteries, check_mocap)
 
 if TYPE_CHECKING:
+    from pgflow_cli.loop import FlightRecorder
     from pgflow_cli.natnet import NatNetClient, ServerInfo
     from pgflow_cli.scenario.models import Scenario
     from pgflow_cli.tello import TelloFleet
@@ -283,7 +284,7 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
             out_dir: str | Path = "logs", command_line: str = "", preflight_result: Preflight | None = None,
             on_tick: Callable[[float], None] | None = None, guidance: GuidanceLaw | None = None,
             mission: MissionConfig | None = None, on_event: Callable[[Event], None] | None = None,
-            on_status: Callable[[FlyStatus], None] | None = None) -> FlyRun:
+            on_status: Callable[[FlyStatus], None] | None = None, view: "FlightRecorder | None" = None) -> FlyRun:
     """Take off, fly ``scenario`` through the shared loop paced to the wall clock, and land.
 
     ``duration_s`` (default ``fly.duration_s``) is the flight time after which
@@ -293,7 +294,8 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
     mocap without take-off, rc or land.  Exceptions other than an emergency stop
     propagate, after landing every drone.  A live view gets every event as it is
     recorded (``on_event``, take-off included) and a :class:`FlyStatus` a few times
-    a second (``on_status``); ``on_tick`` gets the loop time after every tick.
+    a second (``on_status``); ``on_tick`` gets the loop time after every tick;
+    ``view`` (a live view that only queues) every tick and event after the log.
     """
     from pgflow_cli.tello import TelloError
 
@@ -327,7 +329,7 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
     wall0 = time.monotonic()
     with open_log(setup, out_dir, seed=None, source="fly-dry-run" if dry_run else "fly", command_line=command_line,
                   extra=extra) as writer:
-        recorder = SummaryRecorder(writer, mocap, on_event, on_status)
+        recorder = SummaryRecorder(viewed(writer, view), mocap, on_event, on_status)
         # a landing drone lost this long is down by its own land manoeuvre: its mission is over
         loop = scenario_loop(setup, source=mocap, sink=sink, monitors=monitors, clearance=clearance,
                              lost=lambda: mocap.lost_for(cfg.mocap_land_age_s + cfg.lost_landing_s),
@@ -368,6 +370,9 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
     wall_s = time.monotonic() - wall0
     summary = _summary(recorder, mocap, sink, scenario.guidance.rate_hz, takeoff_s, wall_s, outcome,
                        preflight_result)
+    if result is not None and result.ticks:
+        # the log's (and a live view's) share of each tick, after the commands are sent
+        summary["tick_record_mean_ms"] = round(result.timing.log / result.ticks * 1e3, 6)
     (writer.folder / "flight.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     log.info("fly %s: %s, %d ticks, log in %s", scenario.name, outcome, recorder.ticks, writer.folder)
     return FlyRun(writer.folder, outcome, result, summary, dry_run)

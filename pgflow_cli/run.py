@@ -87,6 +87,34 @@ def open_log(setup: RunSetup, out_dir: str | Path, *, seed: int | None, source: 
                      source=source, command_line=command_line, extra=extra)
 
 
+class ViewedRecorder:
+    """The log and a live view as one flight recorder: each tick and event to the log, then to the view.
+
+    The view (:class:`pgflow_cli.export.live.LiveView`) only queues what it is
+    given, so the loop never waits for a viewer.
+    """
+
+    def __init__(self, log: FlightRecorder, view: FlightRecorder):
+        self.log, self.view = log, view
+
+    @property
+    def folder(self) -> Path:
+        return self.log.folder
+
+    def write_tick(self, record) -> None:
+        self.log.write_tick(record)
+        self.view.write_tick(record)
+
+    def write_events(self, events) -> None:
+        self.log.write_events(events)
+        self.view.write_events(events)
+
+
+def viewed(log: FlightRecorder, view: FlightRecorder | None) -> FlightRecorder:
+    """``log``, or ``log`` and ``view`` together (:class:`ViewedRecorder`) when there is a view."""
+    return log if view is None else ViewedRecorder(log, view)
+
+
 def scenario_loop(setup: RunSetup, *, source: PoseSource, sink: CommandSink, monitors: Sequence[SafetyMonitor] = (),
                   clearance: "ClearanceFn | None" = None, lost: Callable[[], np.ndarray] | None = None,
                   recorder: FlightRecorder | None = None, clock: Clock | None = None,

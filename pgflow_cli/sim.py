@@ -22,9 +22,9 @@ from typing import Callable, Sequence
 import numpy as np
 
 from pgflow_cli.dynamics import TelloDynamics
-from pgflow_cli.loop import LOOP_TIME_SLACK, GuidanceLaw, LoopResult, Poses, State, WallClock
+from pgflow_cli.loop import LOOP_TIME_SLACK, FlightRecorder, GuidanceLaw, LoopResult, Poses, State, WallClock
 from pgflow_cli.missions import MissionConfig
-from pgflow_cli.run import open_log, prepare, scenario_loop
+from pgflow_cli.run import open_log, prepare, scenario_loop, viewed
 from pgflow_cli.scenario.models import Scenario, SimConfig
 
 log = logging.getLogger(__name__)
@@ -156,13 +156,15 @@ class SimRun:
 def run_sim(scenario: Scenario, meshes: Sequence | None = None, *, duration_s: float | None = None,
             seed: int | None = None, out_dir: str | Path = "logs", realtime: bool = False,
             command_line: str = "", on_tick: Callable[[float], None] | None = None,
-            guidance: GuidanceLaw | None = None, mission: MissionConfig | None = None) -> SimRun:
+            guidance: GuidanceLaw | None = None, mission: MissionConfig | None = None,
+            view: FlightRecorder | None = None) -> SimRun:
     """Simulate ``scenario`` through the shared loop and write its log folder under ``out_dir``.
 
     ``meshes`` are the scenario's building meshes (built if None); ``duration_s``
     and ``seed`` override ``scenario.sim``; ``realtime`` paces the loop to the
     wall clock; ``guidance`` replaces PGFlow (tests fly other laws through
-    the same loop); ``on_tick`` gets the loop time after every tick.
+    the same loop); ``on_tick`` gets the loop time after every tick; ``view``
+    (a live view) gets every tick and event after the log.
     """
     setup = prepare(scenario, meshes, guidance, mission)
     duration_s = scenario.sim.duration_s if duration_s is None else float(duration_s)
@@ -170,7 +172,7 @@ def run_sim(scenario: Scenario, meshes: Sequence | None = None, *, duration_s: f
     drones = SimulatedDrones.from_scenario(scenario, seed)
     with open_log(setup, out_dir, seed=seed, source="sim", command_line=command_line,
                   extra={"duration_s": duration_s, "realtime": realtime}) as recorder:
-        loop = scenario_loop(setup, source=drones, sink=drones, recorder=recorder,
+        loop = scenario_loop(setup, source=drones, sink=drones, recorder=viewed(recorder, view),
                              clock=WallClock() if realtime else None, on_tick=on_tick)
         result = loop.run(duration_s)
     log.info("sim %s: %d ticks, %s, log in %s", scenario.name, result.ticks, result.reason, recorder.folder)

@@ -70,3 +70,22 @@ def _private_cache_dir(tmp_path_factory: pytest.TempPathFactory):
         os.environ.pop("PGFLOW_CACHE_DIR", None)
     else:
         os.environ["PGFLOW_CACHE_DIR"] = previous
+
+
+@pytest.fixture(scope="session")
+def block_and_target_scenario():
+    """Make the scenario of the MCAP and live-view tests under a folder: red flies past a block, blue follows the
+    waypoint target star (stopped at 3.4 s): every kind of channel and an event within a few seconds."""
+    from pgflow_cli.scenario import Scenario
+
+    def make(base_dir):
+        return Scenario.model_validate({
+            "name": "viztest", "arena": {"bounds": [[-3, -3, 0], [3, 3, 2.5]]},
+            "guidance": {"panel_size": 0.4},
+            "buildings": [{"name": "block", "shape": "box", "size": [0.8, 0.8, 1.5], "center": [0, 0, 0]}],
+            "drones": [{"name": "red", "start": [-1.6, 0.3, 1], "goals": [[1.6, 0.3, 1]]},
+                       {"name": "blue", "start": [2, -2, 1], "follow": "star"}],
+            "targets": [{"name": "star", "kind": "waypoints", "points": [[2, -2, 1], [1, -2, 1.2]], "speed": 0.3}],
+            "base_dir": base_dir})
+
+    return make

@@ -24,27 +24,15 @@ from pgflow_cli.export.mcap import write_mcap
 from pgflow_cli.geometry import scene_meshes
 from pgflow_cli.logs import read_events, read_log, read_meshes
 from pgflow_cli.report import stored_scenario
-from pgflow_cli.scenario import Scenario, standoff
+from pgflow_cli.scenario import standoff
 from pgflow_cli.sim import run_sim
 
 
-def scenario(tmp_path) -> Scenario:
-    """Two drones past a block, one of them following a waypoint target: every kind of channel, a few seconds."""
-    return Scenario.model_validate({
-        "name": "mcaptest", "arena": {"bounds": [[-3, -3, 0], [3, 3, 2.5]]},
-        "guidance": {"panel_size": 0.4},
-        "buildings": [{"name": "block", "shape": "box", "size": [0.8, 0.8, 1.5], "center": [0, 0, 0]}],
-        "drones": [{"name": "red", "start": [-1.6, 0.3, 1], "goals": [[1.6, 0.3, 1]]},
-                   {"name": "blue", "start": [2, -2, 1], "follow": "star"}],
-        "targets": [{"name": "star", "kind": "waypoints", "points": [[2, -2, 1], [1, -2, 1.2]], "speed": 0.3}],
-        "base_dir": tmp_path})
-
-
 @pytest.fixture(scope="module")
-def flown(tmp_path_factory):
+def flown(tmp_path_factory, block_and_target_scenario):
     """A simulated flight, its log folder and its MCAP file (written once for the module's tests)."""
     tmp_path = tmp_path_factory.mktemp("mcap")
-    run = run_sim(scenario(tmp_path), duration_s=9.0, out_dir=tmp_path / "logs")
+    run = run_sim(block_and_target_scenario(tmp_path), duration_s=9.0, out_dir=tmp_path / "logs")
     path = tmp_path / "flight.mcap"
     export = write_mcap(run.folder, path)
     return run.folder, path, export, read_mcap(path)

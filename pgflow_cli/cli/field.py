@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Optional
 
@@ -12,6 +13,7 @@ from pgflow_cli.cli.outputs import check_outputs
 from pgflow_cli.cli.progress import GUIDANCE_STAGE, FlightView, stage
 from pgflow_cli.cli.render import (fly_loop_summary, mocap_rows, mocap_table, plan_table, preflight_summary,
                                    report_tables)
+from pgflow_cli.cli.view import VIEW_HELP, VIEW_PORT, VIEW_PORT_HELP, check_view, grown_meshes, live_view
 
 #: The NatNet versions `pgflow arena` can stream, by their --natnet spelling.
 NATNET_VERSIONS = {"3.0": (3, 0), "4.1": (4, 1)}
@@ -38,6 +40,8 @@ def fly(
     duration: Optional[float] = typer.Option(None, "--duration", metavar="S", min=0, max=3600,
                                              help="flight time, then every drone lands "
                                                   "(default: the scenario's fly.duration_s)"),
+    live: bool = typer.Option(False, "--view", help=VIEW_HELP),
+    view_port: int = typer.Option(VIEW_PORT, "--view-port", metavar="PORT", min=0, max=65535, help=VIEW_PORT_HELP),
 ) -> None:
     """Fly real Tellos with OptiTrack mocap through the 40 Hz loop (or rehearse against `pgflow arena`).
 
@@ -47,6 +51,7 @@ def fly(
     input or a refused pre-flight (nothing took off).
     """
     check_outputs(("--out", "logs", out))
+    check_view(live)
     import shlex
     import sys
 
@@ -79,7 +84,13 @@ def fly(
                           f"({describe_stream(mocap.multicast, mocap.group)}): "):
         client = NatNetClient.from_mocap(mocap)
     fleet = None
+    viewing = ExitStack()
     try:
+        # before pre-flight: a port in use is found before anything flies, and Foxglove can connect meanwhile
+        feed = viewing.enter_context(live_view(
+            errors, [d.name for d in plan.drones], [d.radius for d in plan.drones], [d.follow for d in plan.drones],
+            [m.mesh for m in scene.meshes], grown_meshes(scene), plan.arena.bounds, view_port,
+            f"pgflow fly {plan.name}")) if live else None
         with exit_on((ValueError, TelloError), f"{scenario}: drones: "):
             fleet = TelloFleet.from_scenario(plan)
         errors.print(f"pre-flight: mocap {mocap.server}:{mocap.command_port}, "
@@ -109,11 +120,12 @@ def fly(
             with view:
                 run = run_fly(plan, client, fleet, meshes=scene.meshes, duration_s=duration, dry_run=dry_run,
                               out_dir=out, command_line=shlex.join(sys.argv), preflight_result=pre,
-                              guidance=guidance, on_event=view.event, on_status=view.status)
+                              guidance=guidance, on_event=view.event, on_status=view.status, view=feed)
     finally:
         if fleet is not None:
             fleet.close()
         client.close()
+        viewing.close()
     with exit_on(LogError, f"{run.folder}: cannot read the flight log back: ", code=EXIT_FLIGHT_FAILED):
         flight = read_log(run.folder)
         report = flight_report(flight, read_meshes(run.folder))

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Iterator, Optional
 
@@ -12,6 +12,7 @@ from pgflow_cli.cli.errors import EXIT_FLIGHT_FAILED, EXIT_OK, exit_on, fail, lo
 from pgflow_cli.cli.outputs import check_outputs, make_parent
 from pgflow_cli.cli.progress import GUIDANCE_STAGE, frame_bar, stage
 from pgflow_cli.cli.render import progress_bar, report_tables, resimulation, sim_timing
+from pgflow_cli.cli.view import VIEW_HELP, VIEW_PORT, VIEW_PORT_HELP, check_view, grown_meshes, live_view
 
 
 @contextmanager
@@ -38,12 +39,15 @@ def sim(
     mcap: Optional[Path] = typer.Option(None, "--mcap", metavar="FILE.mcap",
                                         help="write the flight as an MCAP file for Foxglove or PlotJuggler "
                                              "(the viz extra)"),
+    live: bool = typer.Option(False, "--view", help=f"{VIEW_HELP}; paces the loop to the wall clock"),
+    view_port: int = typer.Option(VIEW_PORT, "--view-port", metavar="PORT", min=0, max=65535, help=VIEW_PORT_HELP),
 ) -> None:
     """Simulate the flight through the 40 Hz loop, write a log folder and print the flight report.
 
     Exits 0 when every drone finished without collision or geofence breach, 1 otherwise, 2 for bad input.
     """
     check_outputs(("--out", "logs", out), ("--plot", "plot", plot), ("--mcap", "mcap", mcap))
+    check_view(live)
     import shlex
     import sys
     import time
@@ -66,12 +70,17 @@ def sim(
         guidance = Guidance.from_scenario(scene.scenario)
     total = scene.scenario.sim.duration_s if duration is None else duration
     progress = progress_bar("sim", errors)
+    plan = scene.scenario
+    realtime = realtime or live          # a live view of a flight done in a second shows nothing
+    viewing = (live_view(errors, [d.name for d in plan.drones], [d.radius for d in plan.drones],
+                         [d.follow for d in plan.drones], [m.mesh for m in scene.meshes], grown_meshes(scene),
+                         plan.arena.bounds, view_port, f"pgflow sim {plan.name}") if live else nullcontext())
     with exit_on((OSError, LogError), f"{out}: cannot write the log: "):
-        with progress:
+        with viewing as view, progress:
             task = progress.add_task(scene.scenario.name, total=total)
             run = run_sim(scene.scenario, scene.meshes, duration_s=duration, seed=seed, out_dir=out,
                           realtime=realtime, command_line=shlex.join(sys.argv), guidance=guidance,
-                          on_tick=lambda t: progress.update(task, completed=t))
+                          on_tick=lambda t: progress.update(task, completed=t), view=view)
         flight = read_log(run.folder)
         report = flight_report(flight, read_meshes(run.folder))
     console = Console()
@@ -85,12 +94,7 @@ def sim(
             plot_flight(flight, read_meshes(run.folder), stored_scenario(run.folder), make_parent(plot))
         console.print(f"plot written to {plot}", highlight=False)
     if mcap is not None:
-        from pgflow_cli.geometry import scene_meshes
-        from pgflow_cli.scenario import standoff
-
-        # the grown bodies guidance was built with (cached): no second meshing
-        grown = [m.mesh for m in scene_meshes(scene.scenario, standoff(scene.scenario))] if scene.meshes else []
-        _write_mcap(console, run.folder, mcap, grown)
+        _write_mcap(console, run.folder, mcap, grown_meshes(scene))
     raise typer.Exit(EXIT_OK if report.success else EXIT_FLIGHT_FAILED)
 
 
@@ -118,6 +122,8 @@ def replay(
     mcap: Optional[Path] = typer.Option(None, "--mcap", metavar="FILE.mcap",
                                         help="write the flight as an MCAP file for Foxglove or PlotJuggler "
                                              "(the viz extra)"),
+    live: bool = typer.Option(False, "--view", help=f"{VIEW_HELP}: in real time once a viewer subscribes"),
+    view_port: int = typer.Option(VIEW_PORT, "--view-port", metavar="PORT", min=0, max=65535, help=VIEW_PORT_HELP),
 ) -> None:
     """Report, plot, animate or re-simulate a flight from its log folder alone.
 
@@ -125,6 +131,7 @@ def replay(
     with --check, 1 when the flight failed.
     """
     check_outputs(("--plot", "plot", plot), ("--animate", "animation", animate), ("--mcap", "mcap", mcap))
+    check_view(live)
     from rich.console import Console
 
     from pgflow_cli.logs import LogError, read_log, read_meshes
@@ -169,5 +176,31 @@ def replay(
         console.print(resimulation(resimulate_flight(flight, guidance)), highlight=False, soft_wrap=True)
     if mcap is not None:
         _write_mcap(console, flight.folder, mcap)
+    if live:
+        _replay_live(console, flight, meshes, view_port)
     if check and not report.success:
         raise typer.Exit(EXIT_FLIGHT_FAILED)
+
+
+def _replay_live(console, flight, meshes, port: int) -> None:
+    """Serve the logged flight live: wait for a viewer, then stream it in real time (Ctrl-C stops)."""
+    from pgflow_cli.export.live import play, wait_for_client
+    from pgflow_cli.export.mcap import grown_bodies
+    from pgflow_cli.logs import LogError, read_events
+
+    setup = flight.setup
+    try:
+        grown = grown_bodies(flight.folder)
+    except LogError as exc:
+        typer.echo(f"warning: {exc}; the live view has no grown bodies", err=True)
+        grown = ()
+    with live_view(console, setup.names, setup.radii, setup.follow, meshes, grown, setup.bounds, port,
+                   f"pgflow replay {flight.folder.name}") as view:
+        console.print("waiting for a viewer to subscribe (Ctrl-C to stop) ...", highlight=False)
+        try:
+            wait_for_client(view)
+            play(view, flight, read_events(flight.folder))
+        except KeyboardInterrupt:
+            console.print("live view stopped", highlight=False)
+            return
+    console.print(f"live view: {len(flight.t)} ticks streamed", highlight=False)

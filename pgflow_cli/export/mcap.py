@@ -16,7 +16,7 @@ from typing import Sequence
 import foxglove
 from foxglove.mcap import MCAPWriteOptions
 
-from pgflow_cli.export.metrics import flight_metrics
+from pgflow_cli.export.metrics import events_by_tick, flight_metrics
 from pgflow_cli.export.publish import FlightPublisher
 from pgflow_cli.logs import LogError, read_events, read_log, read_meshes
 
@@ -73,7 +73,7 @@ def write_mcap(log_path: str | Path, path: str | Path, *, grown: Sequence | None
     flight = read_log(log_path)
     folder = flight.folder
     buildings = read_meshes(folder)
-    events = sorted(read_events(folder), key=lambda e: (e.t, e.tick))
+    events = read_events(folder)
     has_grown = True
     if grown is None:
         try:
@@ -91,20 +91,15 @@ def write_mcap(log_path: str | Path, path: str | Path, *, grown: Sequence | None
     try:
         publisher = FlightPublisher(context, setup.names, setup.radii, drone_rgba(setup.names), setup.follow)
         publisher.scene(buildings, grown, setup.bounds)
-        pending = 0
         n = len(setup.names)
+        before, after = events_by_tick(events, flight.tick.tolist())
         for k, t in enumerate(flight.t):
-            tick = int(flight.tick[k])
-            due = pending
-            while due < len(events) and events[due].tick <= tick:
-                due += 1
-            publisher.events(events[pending:due])
-            pending = due
+            publisher.events(before[k])
             publisher.tick(float(t), flight.positions[k], flight.commands[k], flight.goals[k], flight.states[k],
                            flight.goal_index[k], [metrics.row(k, i) for i in range(n)])
         if len(flight.t):
             publisher.send_paths(float(flight.t[-1]), flight.positions[-1])
-        publisher.events(events[pending:])
+        publisher.events(after)
     finally:
         writer.close()
     return McapExport(Path(path), len(flight.t), len(events), has_grown)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -90,3 +90,19 @@ def arena_edges(bounds: np.ndarray) -> np.ndarray:
     corners = np.array([[(low, high)[(c >> axis) & 1][axis] for axis in range(3)] for c in range(8)])
     pairs = [(a, a | (1 << axis)) for a in range(8) for axis in range(3) if not a & (1 << axis)]
     return corners[np.array(pairs).ravel()]
+
+
+def events_by_tick(events: Sequence, ticks: Sequence[int]) -> tuple[list[list], list]:
+    """Events (with ``t`` and ``tick``) grouped for a flight's ``ticks`` in order: (before each tick, after the last).
+
+    An event goes out with the first tick at or after its own (a log's damaged ticks may be missing), in time order.
+    """
+    ordered = sorted(events, key=lambda e: (e.t, e.tick))
+    groups, pending = [], 0
+    for tick in ticks:
+        due = pending
+        while due < len(ordered) and ordered[due].tick <= tick:
+            due += 1
+        groups.append(ordered[pending:due])
+        pending = due
+    return groups, ordered[pending:]
