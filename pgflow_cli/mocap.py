@@ -114,4 +114,5 @@ class MocapPoses:
 def mocap_counters(stats: "ClientStats") -> dict[str, int]:
     """What the NatNet client refused or could not read (a :class:`~pgflow_cli.natnet.ClientStats`), for reports."""
     return {"frames": stats.frames_received, "decode_errors": stats.decode_errors,
-            "invalid_samples": stats.invalid_samples, "foreign_packets": stats.foreign_packets}
+            "invalid_samples": stats.invalid_samples, "foreign_packets": stats.foreign_packets,
+            "superseded_frames": stats.superseded_frames, "ignored_bodies": stats.ignored_bodies}

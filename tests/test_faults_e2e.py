@@ -1,7 +1,7 @@
 """Faults and hostile traffic in a rehearsed flight (issue 13): `pgflow fly` against a virtual arena.
 
 The flights are test_fly_e2e's short variants of the paper's scenario 1 on loopback addresses of this
-file's own (127.0.0.100 to .139); the verdicts come from the exit code, the flight log and flight.json.
+file's own (127.0.0.24 to .53); the verdicts come from the exit code, the flight log and flight.json.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from pgflow_cli.scenario import load_scenario
 from test_fly_e2e import (TAKEOFF_S, fly, free_port, loopback_multicast_works, only_log, replay_exit, short_scenario,
                           state_codes, summary, wait_until)
 
-_next_block = iter(range(115, 140, 5))
+_next_block = iter(range(24, 54, 5))   # a block of five per call, six calls
 
 
 def addresses() -> dict[str, str]:
@@ -113,3 +113,40 @@ def test_pgflow_mocap_listens_on_the_routed_address_unless_told_every_interface(
     assert "mocap: listened on 127.0.0.1: " in routed.stderr          # the loopback route, not every interface
     assert "mocap: listened on 0.0.0.0: " in every.stderr              # only when asked by name
     assert "; dropped 0 datagrams from other hosts, 0 undecodable, 0 invalid samples" in routed.stderr
+
+
+# ------------------------------------------------------------------- floods and jumps
+
+def flood_frame(first_id: int, count: int, version) -> bytes:
+    """A tracked FRAMEOFDATA of ``count`` rigid bodies with ids from ``first_id`` (1680 fill a 64 KB datagram)."""
+    from pgflow_cli.natnet import FrameOfData, RigidBody, encode_frame_of_data
+    from pgflow_cli.natnet.messages import RIGID_BODY_TRACKING_VALID
+
+    bodies = tuple(RigidBody(first_id + k, (0.1 * k, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0), 0.0, RIGID_BODY_TRACKING_VALID)
+                   for k in range(count))
+    return encode_frame_of_data(FrameOfData(frame_number=first_id, rigid_bodies=bodies), version)
+
+
+@pytest.mark.parametrize("asked", [True, False], ids=["scenario-bodies", "any-bodies"])
+def test_a_flood_of_new_rigid_bodies_grows_no_table(asked):
+    from pgflow_cli.natnet import MotiveServer, NatNetClient
+    from pgflow_cli.natnet.client import MAX_BODIES
+
+    ips = addresses()
+    truth = [(1, (0.5, 1.0, -0.25), (0.0, 0.0, 0.0, 1.0), True)]
+    with MotiveServer(ips["server"], lambda: truth, command_port=0, rate_hz=100.0) as server, \
+            NatNetClient(ips["server"], local=ips["local"], multicast=False, command_port=server.command_port,
+                         rigid_bodies={1} if asked else None) as client, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as flood:
+        assert client.wait_for_frames(5, 5.0)
+        flood.bind((ips["server"], 0))          # from the server's own address: past the source check
+        for k in range(40):
+            flood.sendto(flood_frame(1000 + 1700 * k, 1680, server.natnet_version), client.local_address)
+        assert client.wait_for_frames(5, 3.0)
+        time.sleep(0.2)
+        latest, stats = client.latest(), client.stats()
+    assert set(latest) == {1} if asked else len(latest) <= MAX_BODIES
+    assert latest[1].position_enu[0] == 0.5 and latest[1].tracking_valid
+    # every flooded body was read and left out, or its whole frame was superseded unread by a newer one
+    assert stats.ignored_bodies + 1680 * stats.superseded_frames >= 40 * 1680 - MAX_BODIES
+    assert stats.ignored_bodies > 0 and stats.decode_errors == 0

@@ -26,6 +26,12 @@ def _load_scene(scenario: Path):
         return load_scene(scenario)
 
 
+def flown_bodies(plan) -> set[int]:
+    """The rigid-body ids a flight of ``plan`` reads: its drones', and any target's that follows a rigid body."""
+    bodies = {d.rigid_body for d in plan.drones} | {getattr(t, "rigid_body", None) for t in plan.targets}
+    return {int(b) for b in bodies if b is not None}
+
+
 def _aborted(exc: BaseException) -> str:
     """Why a flight stopped with an exception: an OS error's text, else the error's type and message."""
     return reason(exc) if isinstance(exc, OSError) else f"{type(exc).__name__}: {exc}"
@@ -82,7 +88,8 @@ def fly(
     listen = mocap.local if "local" in mocap.model_fields_set else f"the address routed to {mocap.server}"
     with exit_on(OSError, f"{scenario}: arena.mocap: cannot listen on {listen} "
                           f"({describe_stream(mocap.multicast, mocap.group)}): "):
-        client = NatNetClient.from_mocap(mocap)
+        # only the bodies this flight flies by or follows: a flood of other ids costs no table and no work
+        client = NatNetClient.from_mocap(mocap, rigid_bodies=flown_bodies(plan))
     fleet = None
     viewing = ExitStack()
     try:

@@ -11,7 +11,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING, Collection, Sequence
 
 import numpy as np
 
@@ -30,6 +30,13 @@ log = logging.getLogger(__name__)
 
 #: Packets handled per socket before the loop looks at its clock again.
 _MAX_DRAIN = 256
+#: Rigid bodies a client keeps at most when it is not told which: a flood of new ids cannot grow its table.
+MAX_BODIES = 256
+#: The first bytes of a FRAMEOFDATA packet (its message id), to pick the newest frame of a drain unread.
+_FRAME_ID = int(MessageId.FRAMEOFDATA).to_bytes(2, "little")
+#: Frame bytes decoded per drain, at most: hundreds of Motive's frames (a few hundred bytes to a few KB each),
+#: four flooded 64 KB ones; past it only the newest frame waiting is decoded.
+_DECODE_BYTES_PER_DRAIN = 1 << 18
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,6 +78,8 @@ class ClientStats:
     decode_errors: int
     invalid_samples: int             # rigid-body samples flagged tracked with a non-finite pose, dropped
     foreign_packets: int             # datagrams from any address but the configured server's, dropped unread
+    superseded_frames: int           # frames that a newer frame of the same drain replaced, dropped unread
+    ignored_bodies: int              # rigid-body samples of bodies not tracked (not asked for, or past MAX_BODIES)
     last_frame_number: int | None
     last_frame_monotonic: float
     frame_rate_hz: float
@@ -118,7 +127,12 @@ class NatNetClient:
     ``local``.  Frames are decoded once SERVERINFO gave the version, unless
     ``natnet_version`` forces one.  Only Motive is trusted: a datagram whose
     source address is not ``server`` (on either socket) is counted in
-    ``foreign_packets`` and dropped unread.  A bad packet is counted and
+    ``foreign_packets`` and dropped unread.  Work per read is bounded
+    whatever arrives: past :data:`_DECODE_BYTES_PER_DRAIN` of frames in one
+    read of a socket only the newest frame waiting is decoded (the older ones
+    are counted in ``superseded_frames``), and only the
+    ``rigid_bodies`` asked for are kept (all, up to :data:`MAX_BODIES`, when
+    None; the rest counted in ``ignored_bodies``).  A bad packet is counted and
     logged; it never stops the receiver.  Starts on construction; ``close()``
     stops it.
     """
@@ -127,7 +141,8 @@ class NatNetClient:
                  group: str = DEFAULT_MULTICAST_GROUP, command_port: int = DEFAULT_COMMAND_PORT,
                  data_port: int = DEFAULT_DATA_PORT, up_axis: str = "y",
                  natnet_version: Sequence[int] | None = None, keepalive_interval_s: float = 1.0,
-                 rate_window_s: float = 1.0, client_name: str = "pgflow"):
+                 rate_window_s: float = 1.0, client_name: str = "pgflow",
+                 rigid_bodies: Collection[int] | None = None):
         check_up_axis(up_axis)
         self._server = (server, int(command_port))
         self._multicast = bool(multicast)
@@ -149,6 +164,9 @@ class NatNetClient:
         self._decode_errors = 0
         self._invalid_samples = 0
         self._foreign_packets = 0
+        self._superseded_frames = 0
+        self._ignored_bodies = 0
+        self._wanted = frozenset(int(b) for b in rigid_bodies) if rigid_bodies is not None else None
         self._last_frame_number: int | None = None
         self._last_frame_monotonic = math.nan
         self._model_wanted = True
@@ -220,7 +238,8 @@ class NatNetClient:
     def stats(self) -> ClientStats:
         with self._lock:
             return ClientStats(self._frames_received, self._frames_without_version, self._decode_errors,
-                               self._invalid_samples, self._foreign_packets, self._last_frame_number, self._last_frame_monotonic,
+                               self._invalid_samples, self._foreign_packets, self._superseded_frames,
+                               self._ignored_bodies, self._last_frame_number, self._last_frame_monotonic,
                                self._frame_rate.rate_hz(time.monotonic()))
 
     def latest(self) -> dict[int, RigidBodyPose]:
@@ -312,15 +331,17 @@ class NatNetClient:
 
     def _drain(self, sock: socket.socket) -> None:
         server = self._server[0]
+        newest: tuple[bytes, float] | None = None   # frames are whole snapshots: past the budget the latest will do
+        budget = _DECODE_BYTES_PER_DRAIN
         for _ in range(_MAX_DRAIN):
             try:
                 packet, (source, _) = sock.recvfrom(MAX_DATAGRAM)
             except BlockingIOError:
-                return
+                break
             except OSError as exc:
                 # e.g. ECONNREFUSED from an ICMP reply while the server is not up yet.
                 log.debug("client socket: %s", exc)
-                return
+                break
             if source != server:   # a spoofed pose from another host must never reach a drone
                 with self._lock:
                     self._foreign_packets += 1
@@ -329,18 +350,32 @@ class NatNetClient:
                     log.warning("NatNet client: dropped a datagram from %s, not the server %s (%d so far)",
                                 source, server, foreign)
                 continue
-            try:
-                self._handle(packet, time.monotonic())
-            except NatNetDecodeError as exc:
-                with self._lock:
-                    self._decode_errors += 1
-                    errors = self._decode_errors
-                if errors % DECODE_ERROR_LOG_EVERY == 1:
-                    log.warning("NatNet decode error (%d so far): %s", errors, exc)
-            except Exception:
-                with self._lock:
-                    self._decode_errors += 1
-                log.exception("NatNet client: failed to handle a packet")
+            if packet[:2] == _FRAME_ID and (newest is not None or len(packet) > budget):   # past the budget
+                if newest is not None:
+                    with self._lock:
+                        self._superseded_frames += 1
+                newest = (packet, time.monotonic())
+                continue
+            if packet[:2] == _FRAME_ID:
+                budget -= len(packet)
+            self._handle_safely(packet, time.monotonic())
+        if newest is not None:
+            self._handle_safely(*newest)
+
+    def _handle_safely(self, packet: bytes, now: float) -> None:
+        """:meth:`_handle`, with every failure counted and logged: no packet stops the receiver."""
+        try:
+            self._handle(packet, now)
+        except NatNetDecodeError as exc:
+            with self._lock:
+                self._decode_errors += 1
+                errors = self._decode_errors
+            if errors % DECODE_ERROR_LOG_EVERY == 1:
+                log.warning("NatNet decode error (%d so far): %s", errors, exc)
+        except Exception:
+            with self._lock:
+                self._decode_errors += 1
+            log.exception("NatNet client: failed to handle a packet")
 
     def _handle(self, packet: bytes, now: float) -> None:
         message_id, payload = decode_header(packet)
@@ -377,6 +412,17 @@ class NatNetClient:
 
     def _on_frame(self, frame: FrameOfData, now: float) -> None:
         bodies = frame.rigid_bodies
+        with self._lock:
+            if self._wanted is not None:
+                kept = [b for b in bodies if b.id in self._wanted]
+            else:   # the bodies already tracked, and new ones while the table has room
+                kept, room = [], MAX_BODIES - len(self._tracks)
+                for body in bodies:
+                    if body.id in self._tracks or room > 0:
+                        room -= body.id not in self._tracks
+                        kept.append(body)
+            self._ignored_bodies += len(bodies) - len(kept)
+        bodies = tuple(kept)
         if bodies:
             positions, quaternions = motive_to_enu([b.position for b in bodies], [b.quaternion for b in bodies],
                                                    self._up_axis)
