@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Callable, Mapping, Protocol, Sequence
 import numpy as np
 
 from pgflow_cli.loop import Event, State
-from pgflow_cli.scenario.models import RandomWalkTarget, Scenario, WaypointTarget
+from pgflow_cli.scenario.models import RandomWalkMotion, Scenario, WaypointMotion, motion
 
 if TYPE_CHECKING:
     from pgflow_cli.geometry import ClearanceFn
@@ -341,10 +341,11 @@ def targets_from_scenario(scenario: Scenario, clearance: ClearanceFn | None = No
     bounds = np.array(scenario.arena.bounds, dtype=float)
     tracks: dict[str, TargetTrack] = {}
     for target in scenario.targets:
-        if isinstance(target, WaypointTarget):
-            tracks[target.name] = WaypointPath(np.array(target.points), target.speed, target.loop)
-        elif isinstance(target, RandomWalkTarget):
-            tracks[target.name] = RandomWalk(np.array(target.start), target.speed, target.hold_s,
-                                             target.seed, bounds, clearance,
+        moves = motion(target)          # a rigid body's stand-in where no mocap tracks it
+        if isinstance(moves, WaypointMotion):
+            tracks[target.name] = WaypointPath(np.array(moves.points), moves.speed, moves.loop)
+        elif isinstance(moves, RandomWalkMotion):
+            tracks[target.name] = RandomWalk(np.array(moves.start), moves.speed, moves.hold_s,
+                                             moves.seed, bounds, clearance,
                                              scenario.sim.target_margin_m, dt_s)
     return tracks

@@ -140,11 +140,11 @@ def draw_scene(axes: Sequence[Axes], views: Sequence[View], meshes: Sequence[Bui
 
 
 def _draw_missions(ax: Axes, view: View, scenario: Scenario, colors: dict[str, str]) -> None:
-    from pgflow_cli.scenario.models import WaypointTarget
+    from pgflow_cli.scenario.models import WaypointMotion, motion
 
-    targets = {target.name: target for target in scenario.targets}
-    for target in scenario.targets:
-        path = view.project(target.points if isinstance(target, WaypointTarget) else (target.start,))
+    targets = {target.name: motion(target) for target in scenario.targets}
+    for moves in targets.values():
+        path = view.project(moves.points if isinstance(moves, WaypointMotion) else (moves.start,))
         ax.plot(path[:, 0], path[:, 1], "--*", color=TARGET_COLOR, markersize=12, zorder=2.5)
     for drone in scenario.drones:
         color = colors[drone.name]
@@ -152,7 +152,7 @@ def _draw_missions(ax: Axes, view: View, scenario: Scenario, colors: dict[str, s
             route = (drone.start, *drone.goals)
         else:
             followed = targets.get(drone.follow)
-            route = (drone.start, followed.points[0] if isinstance(followed, WaypointTarget) else followed.start)
+            route = (drone.start, followed.points[0] if isinstance(followed, WaypointMotion) else followed.start)
         route = view.project(route)
         ax.plot(route[:, 0], route[:, 1], ":", color=color, linewidth=1, zorder=2.5)
         ax.plot(*route[0], "o", color=color, markersize=7, zorder=3.5, gid="start")

@@ -44,7 +44,7 @@ import numpy as np
 from pgflow_cli.geometry.clearance import inside_box
 from pgflow_cli.loop import LOOP_TIME_SLACK, Action, Event, SafetyResponse, State, TickView
 from pgflow_cli.scenario.load import format_point
-from pgflow_cli.scenario.models import WaypointTarget
+from pgflow_cli.scenario.models import RigidBodyTarget, WaypointTarget
 
 if TYPE_CHECKING:
     from pgflow_cli.geometry import ClearanceFn
@@ -119,6 +119,10 @@ def check_plan(scenario) -> list[Refusal]:
             if not inside_box(np.array(point), box):
                 refusals.append(Refusal(drone.name, f"{what} {format_point(point)} is outside {fence}"))
     for target in scenario.targets:
+        if isinstance(target, RigidBodyTarget):     # fly does not read targets from the mocap yet
+            refusals.append(Refusal(None, f"target {target.name}: kind rigid_body is sim-only for now "
+                                          f"(fly cannot read it from the mocap yet)"))
+            continue
         points = target.points if isinstance(target, WaypointTarget) else (target.start,)
         for point in points:
             if not inside_box(np.array(point), box):

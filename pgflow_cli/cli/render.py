@@ -72,7 +72,7 @@ def scene_tables(scene) -> list:
     import numpy as np
 
     from pgflow_cli.flow import ground_faces
-    from pgflow_cli.scenario import WaypointTarget, standoff
+    from pgflow_cli.scenario import WaypointMotion, motion, standoff
     from pgflow_cli.scenario.load import format_point as xyz
 
     scenario = scene.scenario
@@ -110,12 +110,14 @@ def scene_tables(scene) -> list:
     for column in ("name", "kind", "path / start", "speed m/s", "details"):
         targets.add_column(column, no_wrap=column == "path / start", overflow="fold")
     for target in scenario.targets:
-        if isinstance(target, WaypointTarget):
-            targets.add_row(target.name, target.kind, _stacked(target.points), f"{target.speed:g}",
-                            "loops" if target.loop else "once")
+        moves = motion(target)
+        kind = target.kind if moves is target else f"rigid_body {target.rigid_body} (sim: {moves.kind})"
+        if isinstance(moves, WaypointMotion):
+            targets.add_row(target.name, kind, _stacked(moves.points), f"{moves.speed:g}",
+                            "loops" if moves.loop else "once")
         else:
-            targets.add_row(target.name, target.kind, xyz(target.start), f"{target.speed:g}",
-                            f"seed {target.seed}, new heading every {target.hold_s:g} s")
+            targets.add_row(target.name, kind, xyz(moves.start), f"{moves.speed:g}",
+                            f"seed {moves.seed}, new heading every {moves.hold_s:g} s")
     return [table for table, rows in ((buildings, scene.meshes), (drones, scenario.drones),
                                       (targets, scenario.targets)) if rows]
 

@@ -10,11 +10,11 @@
 from pgflow_cli.scenario.checks import Scene, load_scenario, load_scene
 from pgflow_cli.scenario.load import ScenarioError, ScenarioWarning
 from pgflow_cli.scenario.models import (Arena, Box, Building, Cylinder, Drone, FlyConfig, Gate, GuidanceConfig,
-                                        MeshFile, Mocap, Point, Prism, RandomWalkTarget, Scenario, SimConfig,
-                                        Target, TelloLink, Torus, Tunnel, WaypointTarget, scenario_json_schema,
-                                        standoff)
+                                        MeshFile, Mocap, Motion, Point, Prism, RandomWalkMotion, RandomWalkTarget,
+                                        RigidBodyTarget, Scenario, SimConfig, Target, TelloLink, Torus, Tunnel, WaypointMotion, WaypointTarget,
+                                        motion, scenario_json_schema, standoff)
 
 __all__ = ["Arena", "Box", "Building", "Cylinder", "Drone", "FlyConfig", "Gate", "GuidanceConfig", "MeshFile",
-           "Mocap", "Point", "Prism", "RandomWalkTarget", "Scenario", "ScenarioError", "ScenarioWarning", "Scene",
-           "SimConfig", "Target", "TelloLink", "Torus", "Tunnel", "WaypointTarget", "load_scenario", "load_scene",
-           "scenario_json_schema", "standoff"]
+           "Mocap", "Motion", "Point", "Prism", "RandomWalkMotion", "RandomWalkTarget", "RigidBodyTarget", "Scenario", "ScenarioError", "ScenarioWarning", "Scene",
+           "SimConfig", "Target", "TelloLink", "Torus", "Tunnel", "WaypointMotion", "WaypointTarget", "load_scenario",
+           "load_scene", "motion", "scenario_json_schema", "standoff"]

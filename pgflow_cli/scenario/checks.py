@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterable
 
 from pgflow_cli.scenario.load import (Loc, Problem, ScenarioWarning, Source, did_you_mean, format_point, key_path,
                                       show)
-from pgflow_cli.scenario.models import MeshFile, Point, Scenario, WaypointTarget, standoff
+from pgflow_cli.scenario.models import MeshFile, Point, RigidBodyTarget, Scenario, WaypointMotion, motion, standoff
 
 if TYPE_CHECKING:
     from pgflow_cli.geometry import BuildingMesh
@@ -100,10 +100,12 @@ def _located_points(scenario: Scenario) -> list[tuple[Loc, Point, float]]:
         found += [(("drones", index, "goals", k), goal, drone.radius) for k, goal in enumerate(drone.goals or ())]
     for index, target in enumerate(scenario.targets):
         radius = followers.get(target.name, default_radius)
-        if isinstance(target, WaypointTarget):
-            found += [(("targets", index, "points", k), point, radius) for k, point in enumerate(target.points)]
+        moves = motion(target)
+        where = ("targets", index, "sim") if isinstance(target, RigidBodyTarget) else ("targets", index)
+        if isinstance(moves, WaypointMotion):
+            found += [((*where, "points", k), point, radius) for k, point in enumerate(moves.points)]
         else:
-            found.append((("targets", index, "start"), target.start, radius))
+            found.append(((*where, "start"), moves.start, radius))
     return found
 
 
@@ -128,8 +130,10 @@ def _reference_problems(scenario: Scenario) -> list[Problem]:
         problems += _duplicates((((group, i, "name"), item.name) for i, item in enumerate(items)),
                                 f"{group[:-1]} name")
     drones = scenario.drones
-    problems += _duplicates(((("drones", i, "rigid_body"), d.rigid_body) for i, d in enumerate(drones)),
-                            "rigid_body id")
+    bodies = [(("drones", i, "rigid_body"), d.rigid_body) for i, d in enumerate(drones)]
+    bodies += [(("targets", i, "rigid_body"), t.rigid_body) for i, t in enumerate(scenario.targets)
+               if isinstance(t, RigidBodyTarget)]
+    problems += _duplicates(bodies, "rigid_body id")
     problems += _duplicates(((("drones", i, "tello", "ip"), d.tello.ip if d.tello else None)
                              for i, d in enumerate(drones)), "Tello address")
     target_names = [target.name for target in scenario.targets]
@@ -262,7 +266,7 @@ def _risks(scenario: Scenario, meshes: tuple[BuildingMesh, ...], grown: tuple[Bu
                     risks.append((loc, f"{format_point(goal)} is {gap:.2f} m from building {_label(_nearest(goal, meshes))}: "
                                        f"closer than the drone radius plus arrival_radius "
                                        f"({radius + guidance.arrival_radius:g} m)"))
-    speeds = {target.name: target.speed for target in scenario.targets}
+    speeds = {target.name: motion(target).speed for target in scenario.targets}
     for i, drone in enumerate(drones):
         if drone.follow in speeds and speeds[drone.follow] >= guidance.speed:
             risks.append((("drones", i, "follow"), f"target {drone.follow!r} moves at {speeds[drone.follow]:g} m/s, "

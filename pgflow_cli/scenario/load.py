@@ -230,15 +230,18 @@ class Source:
         """Key path text and 1-based line of ``loc`` (a pydantic loc or a plain key path).
 
         Parts that name a discriminator tag (pydantic inserts ``"box"`` after ``buildings[0]``)
-        are dropped; a key that is missing from the file gets the line of its parent.
+        are dropped; a key that is missing from the file gets the line of its parent.  A tag that
+        is also a key (``kind: rigid_body, rigid_body: 7``) is the tag where more of the loc follows
+        and the key holds no more (a number).
         """
         import yaml
 
         node, anchor, parts = self.root, self.root, []
-        for element in loc:
+        for at, element in enumerate(loc):
             if isinstance(node, yaml.MappingNode) and isinstance(element, str):
                 entry = next(((k, v) for k, v in node.value if k.value == element), None)
-                if entry is None and any(k.value in _DISCRIMINATORS and v.value == element for k, v in node.value):
+                tagged = any(k.value in _DISCRIMINATORS and v.value == element for k, v in node.value)
+                if tagged and (entry is None or (at + 1 < len(loc) and isinstance(entry[1], yaml.ScalarNode))):
                     continue
                 parts.append(element)
                 if entry is None:
@@ -334,7 +337,7 @@ def _types_at(loc: Loc, root: type[BaseModel] = Scenario) -> list:
             if is_model(option):
                 if element in option.model_fields:
                     following += type_options(option.model_fields[element].annotation)
-                elif element in _tags(option):
+                if element in _tags(option):        # a tag can also be a key: kind: rigid_body, rigid_body: 7
                     following.append(option)
             elif get_origin(option) is dict:   # a sweep's vary: any key
                 following += type_options(get_args(option)[1])

@@ -301,20 +301,18 @@ class Drone(_Model):
 
 # ------------------------------------------------------------------------- targets
 
-class WaypointTarget(_Model):
-    """A target moving along straight legs between points."""
+class WaypointMotion(_Model):
+    """Motion along straight legs between points."""
 
-    name: Name = Field(description="unique target name")
     kind: Literal["waypoints"]
     points: tuple[Point, ...] = Field(min_length=1, max_length=MAX_POINTS, description="path corners, m")
     speed: PositiveFloat = Field(description="m/s along the path")
     loop: Flag = Field(False, description="go back to the first point after the last one")
 
 
-class RandomWalkTarget(_Model):
-    """A target moving randomly but reproducibly (seeded) inside the arena."""
+class RandomWalkMotion(_Model):
+    """Random but reproducible (seeded) motion inside the arena."""
 
-    name: Name = Field(description="unique target name")
     kind: Literal["random_walk"]
     start: Point = Field(description="initial position, m")
     speed: PositiveFloat = Field(description="m/s")
@@ -322,7 +320,38 @@ class RandomWalkTarget(_Model):
     hold_s: PositiveFloat = Field(5.0, description="time between heading changes, s")
 
 
-Target = Annotated[Union[WaypointTarget, RandomWalkTarget], Field(discriminator="kind")]
+class WaypointTarget(WaypointMotion):
+    """A target moving along straight legs between points."""
+
+    name: Name = Field(description="unique target name")
+
+
+class RandomWalkTarget(RandomWalkMotion):
+    """A target moving randomly but reproducibly (seeded) inside the arena."""
+
+    name: Name = Field(description="unique target name")
+
+
+Motion = Annotated[Union[WaypointMotion, RandomWalkMotion], Field(discriminator="kind")]
+
+
+class RigidBodyTarget(_Model):
+    """A target carried in the arena (a wand, a helmet): fly reads it from the mocap; sim, replay
+    and pgflow arena move its stand-in ``sim``."""
+
+    name: Name = Field(description="unique target name")
+    kind: Literal["rigid_body"]
+    rigid_body: Annotated[int, Field(ge=0), BeforeValidator(_whole)] = Field(
+        description="Motive rigid-body id of the carried target (distinct from the drones')")
+    sim: Motion = Field(description="the stand-in motion sim and pgflow arena give it (waypoints or random_walk)")
+
+
+Target = Annotated[Union[WaypointTarget, RandomWalkTarget, RigidBodyTarget], Field(discriminator="kind")]
+
+
+def motion(target: WaypointTarget | RandomWalkTarget | RigidBodyTarget) -> WaypointMotion | RandomWalkMotion:
+    """How a target moves where nothing tracks it: itself, or a rigid body's stand-in."""
+    return target.sim if isinstance(target, RigidBodyTarget) else target
 
 
 # ---------------------------------------------------------------------- simulation

@@ -1,0 +1,105 @@
+"""A target carried in the arena (`kind: rigid_body`): its model, checks, sim stand-in and pre-flight."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from pgflow_cli.cli import app
+from pgflow_cli.logs import read_log
+from pgflow_cli.missions import WaypointPath, targets_from_scenario
+from pgflow_cli.safety import check_plan
+from pgflow_cli.scenario import RigidBodyTarget, ScenarioError, WaypointMotion, load_scenario, scenario_json_schema
+
+SCENARIO = """\
+name: wand
+arena: {bounds: [[-3, -3, 0], [3, 3, 2.5]], mocap: {server: 127.0.0.1}}
+guidance: {panel_size: 0.4, rate_hz: 20}
+buildings:
+  - {name: block, shape: box, size: [0.8, 0.8, 1.5], center: [0, 1.5, 0]}
+drones:
+  - {name: blue, start: [-2, -2, 1], follow: wand, rigid_body: 1, tello: {ip: 127.0.0.2}}
+targets:
+  - {name: wand, kind: rigid_body, rigid_body: 7, sim: {kind: waypoints, points: [[-1.5, -2, 1], [0.5, -2, 1.2]], speed: 0.3}}
+"""
+
+
+def _write(tmp_path, text=SCENARIO):
+    path = tmp_path / "wand.yaml"
+    path.write_text(text)
+    return path
+
+
+def test_rigid_body_target_loads_with_its_stand_in_and_the_schema_states_it(tmp_path):
+    (wand,) = load_scenario(_write(tmp_path)).targets
+    assert isinstance(wand, RigidBodyTarget) and wand.rigid_body == 7
+    assert isinstance(wand.sim, WaypointMotion) and wand.sim.points[-1] == (0.5, -2.0, 1.2)
+    schema = scenario_json_schema()
+    body = schema["$defs"]["RigidBodyTarget"]["properties"]["rigid_body"]
+    assert body["minimum"] == 0
+    assert schema["$defs"]["WaypointMotion"]["properties"]["points"]["maxItems"] == 1000
+
+
+@pytest.mark.parametrize("change, where", [
+    ("rigid_body: 7,", "targets[0].rigid_body"),                    # the drone's id
+    ("[0.5, -2, 1.2]]", "targets[0].sim.points[1]"),                 # inside the block
+    ("speed: 0.3}}", "targets[0].sim.name"),                             # a name in the stand-in
+])
+def test_bad_rigid_body_targets_are_one_located_line(tmp_path, change, where):
+    bad = {"rigid_body: 7,": "rigid_body: 1,",
+           "[0.5, -2, 1.2]]": "[0, 1.5, 1]]",
+           "speed: 0.3}}": "speed: 0.3, name: x}}"}[change]
+    with pytest.raises(ScenarioError) as caught:
+        load_scenario(_write(tmp_path, SCENARIO.replace(change, bad)))
+    message = str(caught.value)
+    assert "\n" not in message and f": {where}" in message, message
+    assert message.split(": ")[0].endswith("wand.yaml:9")
+    if where == "targets[0].rigid_body":
+        assert "duplicate rigid_body id 1 (also drones[0].rigid_body)" in message
+    if where == "targets[0].sim.name":
+        assert "unknown key 'name'; expected one of: kind, loop, points, speed" in message
+
+
+def test_sim_follows_the_stand_in_and_logs_it_like_any_target(tmp_path):
+    path = _write(tmp_path)
+    out = tmp_path / "logs"
+    result = CliRunner().invoke(app, ["sim", str(path), "--out", str(out), "--duration", "12",
+                                      "--plot", str(tmp_path / "paths.png")])
+    assert result.exit_code == 0, result.output
+    (folder,) = out.glob("*")
+    flight = read_log(folder)
+    stand_in = WaypointPath(np.array([[-1.5, -2, 1], [0.5, -2, 1.2]]), 0.3, False)
+    expected = np.array([stand_in.position(t) for t in flight.t])
+    np.testing.assert_allclose(flight.goals[:, 0], expected, atol=1e-9)   # the follower's goal is the target
+    assert np.linalg.norm(flight.positions[-1, 0] - expected[-1]) < 0.5
+    assert set(targets_from_scenario(load_scenario(path))) == {"wand"}
+    replayed = CliRunner().invoke(app, ["replay", str(folder), "--plot", str(tmp_path / "again.png")])
+    assert replayed.exit_code == 0, replayed.output
+    assert (tmp_path / "again.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    _check_mcap(tmp_path, folder, len(flight.t))
+
+
+def _check_mcap(tmp_path, folder, rows):
+    """The carried target is in the MCAP export like any followed target (when the viz extra is installed)."""
+    try:
+        import foxglove  # noqa: F401
+        from mcap.reader import make_reader
+    except ImportError:
+        return          # test_export.py skips, naming the install command; CI installs the extra
+    exported = CliRunner().invoke(app, ["replay", str(folder), "--mcap", str(tmp_path / "wand.mcap")])
+    assert exported.exit_code == 0, exported.output
+    with open(tmp_path / "wand.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    counts = {c.topic: summary.statistics.channel_message_counts[i] for i, c in summary.channels.items()}
+    assert counts["/targets/wand/pose"] == counts["/drones/blue/pose"] == rows
+
+
+def test_check_lists_it_and_fly_refuses_it_until_it_reads_the_mocap(tmp_path):
+    path = _write(tmp_path)
+    listed = CliRunner().invoke(app, ["check", str(path)])
+    assert listed.exit_code == 0, listed.output
+    assert "rigid_body 7 (sim: waypoints)" in listed.output
+    refusals = check_plan(load_scenario(path))
+    assert [r.reason for r in refusals] == [
+        "target wand: kind rigid_body is sim-only for now (fly cannot read it from the mocap yet)"]
