@@ -4,7 +4,8 @@
 scenario's loopback Tello addresses and streams their poses as mocap from a
 :class:`~pgflow_cli.natnet.MotiveServer` on its mocap address, so ``pgflow fly`` can be
 rehearsed end to end; :class:`ArenaFaults` (mocap drops, NaN poses, pushes, silent Tellos) are
-applied as each drone's take-off time passes.
+applied as each drone's take-off time passes.  A ``kind: rigid_body`` target is streamed too,
+under its id and name, moving along its ``sim:`` stand-in from the first take-off on.
 """
 
 from __future__ import annotations
@@ -156,10 +157,22 @@ class VirtualArena:
         problems = loopback_problems(scenario)
         if problems:
             raise ArenaError(problems[0] + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""))
+        from pgflow_cli.missions import targets_from_scenario
+        from pgflow_cli.scenario.models import RigidBodyTarget
+
         self.names = tuple(d.name for d in scenario.drones)
+        carried = [t for t in scenario.targets if isinstance(t, RigidBodyTarget)]
+        self.target_names = tuple(t.name for t in carried)
         unknown = sorted(faults.names() - set(self.names))
+        on_targets = {d.drone for d in faults.mocap_drops} | {n.drone for n in faults.nan_poses}
+        unknown = sorted(set(unknown) - (on_targets & set(self.target_names)))
         if unknown:
-            raise ArenaError(f"fault for unknown drone {', '.join(unknown)} (drones are {', '.join(self.names)})")
+            raise ArenaError(f"fault for unknown drone {', '.join(unknown)} (drones are {', '.join(self.names)}"
+                             + (f"; mocap faults may name the targets {', '.join(self.target_names)}"
+                                if carried else "") + ")")
+        tracks = targets_from_scenario(scenario)         # no meshes here: a random walk keeps to the bounds only
+        self._target_tracks = [tracks[t.name] for t in carried]
+        self.target_bodies = tuple(int(t.rigid_body) for t in carried)
         self.scenario = scenario
         self.faults = faults
         self.clock = clock
@@ -170,8 +183,8 @@ class VirtualArena:
         floor = float(scenario.arena.bounds[0][2])
         self._lock = threading.Lock()
         self._takeoff_at = np.full(len(self.names), math.nan)
-        self._dropped = np.zeros(len(self.names), dtype=bool)
-        self._nan = np.zeros(len(self.names), dtype=bool)
+        self._dropped = np.zeros(len(self.names) + len(self.target_names), dtype=bool)   # drones, then targets
+        self._nan = np.zeros(len(self.names) + len(self.target_names), dtype=bool)
         self._pushed = np.zeros(len(faults.pushes), dtype=bool)
         self._log: list[tuple[float, str]] = []
         self.fakes: dict[str, FakeTello] = {}
@@ -184,7 +197,8 @@ class VirtualArena:
                     dynamics=TelloDynamics.from_sim_config(scenario.sim))
             mocap = scenario.arena.mocap
             self.server = MotiveServer.from_mocap(mocap, self._poses,
-                                                  rigid_bodies=dict(zip(self.rigid_bodies, self.names)),
+                                                  rigid_bodies=dict(zip(self.rigid_bodies + self.target_bodies,
+                                                                        self.names + self.target_names)),
                                                   natnet_version=natnet_version, rate_hz=rate_hz)
         except BaseException:
             self.close()
@@ -205,6 +219,10 @@ class VirtualArena:
             for i in np.flatnonzero(first):
                 self._note(now, f"{self.names[i]} took off")
             since = now - self._takeoff_at          # NaN before take-off: no fault is due
+            taken = self._takeoff_at[~np.isnan(self._takeoff_at)]
+            carried_s = now - taken.min() if taken.size else math.nan   # the targets' clock: since the first take-off
+            since = np.concatenate([since, np.full(len(self.target_names), carried_s)])
+            everyone = self.names + self.target_names
             for k, push in enumerate(self.faults.pushes):
                 i = self.names.index(push.drone)
                 if not self._pushed[k] and since[i] >= push.after_takeoff_s:
@@ -212,23 +230,26 @@ class VirtualArena:
                     fakes[i].displace(push.offset_m)
                     self._note(now, "{} pushed by ({:g}, {:g}, {:g}) m".format(push.drone, *push.offset_m))
             for drop in self.faults.mocap_drops:
-                i = self.names.index(drop.drone)
+                i = everyone.index(drop.drone)
                 if not self._dropped[i] and since[i] >= drop.after_takeoff_s:
                     self._dropped[i] = True
                     self._note(now, f"mocap stopped tracking {drop.drone}")
             for fault in self.faults.nan_poses:
-                i = self.names.index(fault.drone)
+                i = everyone.index(fault.drone)
                 if not self._nan[i] and since[i] >= fault.after_takeoff_s:
                     self._nan[i] = True
                     self._note(now, f"mocap streams {fault.drone} tracked at a NaN pose")
             dropped, nan = self._dropped.copy(), self._nan.copy()
         poses = [fake.pose() for fake in fakes]
+        carried_t = 0.0 if math.isnan(carried_s) else carried_s
+        poses += [(np.asarray(track.position(carried_t), dtype=float), 0.0) for track in self._target_tracks]
         positions = np.array([p for p, _ in poses])
         yaw = np.array([y for _, y in poses])
         quaternions = np.stack([np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2), np.cos(yaw / 2)], axis=1)
         motive_p, motive_q = enu_to_motive(positions, quaternions, self.up_axis)
         motive_p[nan] = math.nan
-        return [(body, motive_p[i], motive_q[i], not dropped[i]) for i, body in enumerate(self.rigid_bodies)]
+        bodies = self.rigid_bodies + self.target_bodies
+        return [(body, motive_p[i], motive_q[i], not dropped[i]) for i, body in enumerate(bodies)]
 
     def _note(self, now: float, text: str) -> None:
         self._log.append((now, text))

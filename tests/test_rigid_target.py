@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import json
+import socket
+import time
+
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -19,7 +23,7 @@ guidance: {panel_size: 0.4, rate_hz: 20}
 buildings:
   - {name: block, shape: box, size: [0.8, 0.8, 1.5], center: [0, 1.5, 0]}
 drones:
-  - {name: blue, start: [-2, -2, 1], follow: wand, rigid_body: 1, tello: {ip: 127.0.0.2}}
+  - {name: blue, start: [-2, -2, 1], follow: wand, rigid_body: 1, tello: {ip: 127.0.0.95}}
 targets:
   - {name: wand, kind: rigid_body, rigid_body: 7, sim: {kind: waypoints, points: [[-1.5, -2, 1], [0.5, -2, 1.2]], speed: 0.3}}
 """
@@ -103,3 +107,52 @@ def test_check_lists_it_and_fly_refuses_it_until_it_reads_the_mocap(tmp_path):
     refusals = check_plan(load_scenario(path))
     assert [r.reason for r in refusals] == [
         "target wand: kind rigid_body is sim-only for now (fly cannot read it from the mocap yet)"]
+
+
+# ------------------------------------------------------------------ pgflow arena streams the stand-in
+ARENA_SERVER, ARENA_CLIENT, RED_TELLO, COMMANDER = "127.0.0.91", "127.0.0.92", "127.0.0.93", "127.0.0.94"
+
+
+def _mocap_rows(path):
+    result = CliRunner().invoke(app, ["mocap", str(path), "--duration", "0.4", "--json"])
+    assert result.exit_code == 0, result.output
+    return {row["id"]: row for row in json.loads(result.stdout)}
+
+
+def test_the_arena_streams_the_stand_in_under_its_id_from_the_first_take_off(tmp_path):
+    from pgflow_cli.arena import ArenaError, ArenaFaults, MocapDrop, VirtualArena
+
+    path = tmp_path / "arena.yaml"
+    path.write_text(f"""
+name: carried
+arena:
+  bounds: [[-3, -3, 0], [3, 3, 2.5]]
+  mocap: {{server: {ARENA_SERVER}, local: {ARENA_CLIENT}, multicast: false}}
+drones:
+  - {{name: red, start: [-2, 0, 1], follow: wand, tello: {{ip: {RED_TELLO}}}, rigid_body: 1}}
+targets:
+  - {{name: wand, kind: rigid_body, rigid_body: 7, sim: {{kind: waypoints, points: [[0, 0, 1], [2, 0, 1]], speed: 0.5}}}}
+""")
+    scenario = load_scenario(path)
+    with pytest.raises(ArenaError, match="unknown drone stick.*may name the targets wand"):
+        VirtualArena(scenario, faults=ArenaFaults(mocap_drops=(MocapDrop("stick", 1.0),)))
+    faults = ArenaFaults(mocap_drops=(MocapDrop("wand", 1.2),))
+    with VirtualArena(scenario, takeoff_s=0.2, faults=faults) as arena, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as commander:
+        rows = _mocap_rows(path)
+        assert (rows[7]["name"], rows[7]["tracked"], rows[7]["position"]) == ("wand", True, [0.0, 0.0, 1.0])
+        assert rows[1]["name"] == "red"
+        commander.bind((COMMANDER, 0))
+        commander.settimeout(3.0)
+        for word in (b"command", b"takeoff"):
+            commander.sendto(word, (RED_TELLO, 8889))
+            assert commander.recv(64) == b"ok"
+        took_off = time.monotonic()
+        rows = _mocap_rows(path)
+        moved = rows[7]["position"][0]
+        # the stand-in's clock starts at red's take-off (the arena sees it by 0.2 s) and runs at 0.5 m/s
+        assert 0.0 < moved <= 0.5 * (time.monotonic() - took_off) + 1e-6 and rows[7]["tracked"]
+        time.sleep(max(0.0, took_off + 1.5 - time.monotonic()))
+        rows = _mocap_rows(path)
+        assert not rows[7]["tracked"] and rows[1]["tracked"]
+        assert any("mocap stopped tracking wand" in text for _, text in arena.notes())

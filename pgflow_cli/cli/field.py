@@ -202,6 +202,7 @@ def mocap(
     if scenario is not None:
         plan = _load_scene(scenario).scenario
         drones = {d.rigid_body: d.name for d in plan.drones if d.rigid_body is not None}
+        drones.update({t.rigid_body: f"{t.name} (target)" for t in plan.targets if t.kind == "rigid_body"})
         if plan.arena.mocap is not None:
             # a local address the scenario did not name is routed to, never every interface (NatNetClient.from_mocap)
             settings = plan.arena.mocap.model_dump(include=plan.arena.mocap.model_fields_set | {"server"})
