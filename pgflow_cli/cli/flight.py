@@ -153,6 +153,8 @@ def replay(
         try:
             scenario = stored_scenario(flight.folder, flight.setup)
         except LogError as exc:
+            if resimulate:   # a refusal, so its reason is the one line
+                fail(f"cannot re-simulate: {exc}")
             typer.echo(f"warning: {exc}", err=True)
     if plot is not None:
         with _writing("--plot", plot):
@@ -166,8 +168,6 @@ def replay(
                            on_frame=lambda done, total: frames.update(task, completed=done, total=total))
         console.print(f"written to {animate}", highlight=False)
     if resimulate:
-        if scenario is None:
-            fail("cannot re-simulate without the log's scenario.yaml")
         from pgflow_cli.guidance import Guidance
 
         # a stored scenario this version cannot mesh or guide
