@@ -1,4 +1,4 @@
-"""A seeded fuzzer of everything pgflow reads: scenario files, log folders and NatNet packets (issue 14).
+"""A seeded fuzzer of everything pgflow reads: scenario files, sweep files, log folders, NatNet packets (issue 14).
 
 Mutants are derived from the shipped scenarios, from log folders that ``pgflow sim`` writes of them, and
 from the real Motive captures.  Each scenario or log-folder mutant runs the real command (``pgflow check``
@@ -11,7 +11,7 @@ fails it.  NatNet packets are decoded in-process: they may raise only ``NatNetDe
 
 The short run is ``tests/test_fuzz.py`` (in CI); the long run is this file as a script::
 
-    .venv/bin/python tests/fuzzing.py --scenarios 2000 --logs 500 --packets 20000 --workers 2
+    .venv/bin/python tests/fuzzing.py --scenarios 2000 --logs 500 --sweeps 500 --packets 20000 --workers 2
 """
 
 from __future__ import annotations
@@ -89,10 +89,12 @@ def judge(outcome: Outcome, allowed: tuple[int, ...]) -> Outcome:
     return outcome
 
 
-def run_forked(what: str, argv: list[str], allowed: tuple[int, ...], workdir: Path) -> Outcome:
-    """``pgflow ARGV`` in a forked child (stdout discarded, stderr kept), judged."""
+def run_forked(what: str, argv: list[str] | Callable[[], object], allowed: tuple[int, ...], workdir: Path) -> Outcome:
+    """``pgflow ARGV`` (or a call) in a forked child under the CLI's net (stdout discarded, stderr kept), judged."""
     from pgflow_cli.cli import app
     from pgflow_cli.cli.errors import guarded
+
+    call = argv if callable(argv) else (lambda: app(argv, prog_name="pgflow"))
 
     stderr_path = workdir / "stderr.txt"
     started = time.perf_counter()
@@ -109,7 +111,7 @@ def run_forked(what: str, argv: list[str], allowed: tuple[int, ...], workdir: Pa
             sys.stderr = open(2, "w", closefd=False)
             os.chdir(workdir)
             try:
-                guarded(lambda: app(argv, prog_name="pgflow"))
+                guarded(call)
             except SystemExit as exc:
                 code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
             sys.stderr.flush()
@@ -408,6 +410,60 @@ def fuzz_scenarios(count: int, seed: int, workdir: Path, on_outcome: Callable[[O
     return campaign
 
 
+SWEEP = """\
+scenario: scene.yaml
+runs: 3
+seed: 1
+duration_s: 20
+vary:
+  guidance.speed: [0.3, 0.5]
+  sim.noise_std_m: {uniform: [0, 0.02]}
+  sim.mocap_latency_s: {choice: [0, 0.05]}
+  drones[*].start: {jitter_m: 0.2}
+"""
+
+
+def sweep_mutants(count: int, seed: int) -> Iterator[tuple[str, str]]:
+    """``count`` (name, text) mutants of a sweep file over the paper's first scenario, and of the family form."""
+    rng = random.Random(seed)
+    bases = [yaml.safe_load(SWEEP), {**yaml.safe_load(SWEEP), "scenario": None,
+                                     "family": {"name": "fair", "buildings": [1, 7], "drones": [2, 8]}}]
+    for i in range(count):
+        data = rng.choice(bases)
+        data = {k: v for k, v in data.items() if v is not None}
+        for _ in range(rng.randint(1, 3)):
+            data = mutate_data(data, rng)
+        text = _dump(data) if isinstance(data, (dict, list)) else str(data)
+        if rng.random() < 0.25:
+            text = mutate_text(text, rng)
+        yield f"sweep {i}", text
+
+
+def _load_sweep(path: Path) -> None:
+    """What ``pgflow sweep`` does with the file before it flies: load, check and plan every run."""
+    from pgflow_cli.sweep.campaign import load_campaign
+
+    load_campaign(path)
+
+
+def fuzz_sweeps(count: int, seed: int, workdir: Path, on_outcome: Callable[[Outcome], None] = lambda o: None,
+                start: int = 0, step: int = 1) -> Campaign:
+    campaign = Campaign()
+    for index, (name, text) in enumerate(sweep_mutants(count, seed)):
+        if index % step != start:
+            continue
+        case = workdir / f"w{index}"
+        case.mkdir()
+        shutil.copy(ROOT / "scenarios" / "paper_s1_hexagon.yaml", case / "scene.yaml")
+        (case / "sweep.yaml").write_text(text, encoding="utf-8", errors="surrogatepass")
+        outcome = run_forked(name, lambda: _load_sweep(case / "sweep.yaml"), (0, 2), case)
+        campaign.outcomes.append(outcome)
+        on_outcome(outcome)
+        if outcome.passed:
+            shutil.rmtree(case, ignore_errors=True)
+    return campaign
+
+
 def fuzz_logs(count: int, seed: int, workdir: Path, bases: list[Path],
               on_outcome: Callable[[Outcome], None] = lambda o: None, start: int = 0, step: int = 1) -> Campaign:
     campaign = Campaign()
@@ -440,6 +496,7 @@ def main() -> None:
     parser.add_argument("--scenarios", type=int, default=2000)
     parser.add_argument("--logs", type=int, default=500)
     parser.add_argument("--packets", type=int, default=20000)
+    parser.add_argument("--sweeps", type=int, default=500)
     parser.add_argument("--seed", type=int, default=14)
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--keep", type=Path, default=None, help="keep failing cases here")
@@ -451,6 +508,7 @@ def main() -> None:
     import pgflow_cli.scenario  # noqa: F401
     import pgflow_cli.geometry  # noqa: F401
     import pgflow_cli.report  # noqa: F401
+    import pgflow_cli.sweep.campaign  # noqa: F401 - dask takes seconds to import on a loaded machine
 
     started = time.perf_counter()
     bases = base_folders(workdir / "bases")
@@ -473,22 +531,26 @@ def main() -> None:
                 part.mkdir(exist_ok=True)
                 scen = fuzz_scenarios(args.scenarios, args.seed, part, report, worker, args.workers)
                 logs = fuzz_logs(args.logs, args.seed, part, bases, report, worker, args.workers)
+                sweeps = fuzz_sweeps(args.sweeps, args.seed, part, report, worker, args.workers)
                 (part / "outcomes.json").write_text(json.dumps(
-                    {"scenarios": [o.__dict__ for o in scen.outcomes], "logs": [o.__dict__ for o in logs.outcomes]}))
+                    {"scenarios": [o.__dict__ for o in scen.outcomes], "logs": [o.__dict__ for o in logs.outcomes],
+                     "sweeps": [o.__dict__ for o in sweeps.outcomes]}))
             finally:
                 os._exit(0)
         children.append(pid)
     for pid in children:
         os.waitpid(pid, 0)
-    scen, logs = Campaign(), Campaign()
+    scen, logs, sweeps = Campaign(), Campaign(), Campaign()
     for worker in range(args.workers):
         data = json.loads((workdir / f"w{worker}" / "outcomes.json").read_text())
         scen.outcomes += [Outcome(**o) for o in data["scenarios"]]
         logs.outcomes += [Outcome(**o) for o in data["logs"]]
+        sweeps.outcomes += [Outcome(**o) for o in data["sweeps"]]
     print(scen.summary("pgflow check on scenario mutants"))
     print(logs.summary("pgflow replay on damaged log folders"))
+    print(sweeps.summary("sweep files loaded and planned"))
     print(f"total {time.perf_counter() - started:.0f} s, {args.workers} workers; cases kept in {workdir}")
-    sys.exit(1 if scen.failures() or logs.failures() or problems else 0)
+    sys.exit(1 if scen.failures() or logs.failures() or sweeps.failures() or problems else 0)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 
 ``tests/fuzzing.py`` has the mutators and the judge; run as a script it is the long campaign whose figures
 the README gives.  Here: 40 scenario mutants through ``pgflow check``, 25 damaged log folders through
-``pgflow replay``, 2000 NatNet packets through the decoder, each run bounded in time and memory.  A failing
+``pgflow replay``, 30 sweep files loaded and planned, 2000 NatNet packets through the decoder, each run bounded in time and memory.  A failing
 case names its seed index, so ``fuzzing.scenario_mutants(…)`` rebuilds it.
 """
 
@@ -72,6 +72,15 @@ def test_damaged_log_folders_keep_the_contract(workdir):
     bases = fuzzing.base_folders(workdir / "bases", ("paper_s1_hexagon",))
     campaign = fuzzing.fuzz_logs(25, SEED, workdir, bases)
     assert len(campaign.outcomes) == 25
+    assert not campaign.failures(), _explain(campaign)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="the fuzzer forks")
+def test_sweep_file_mutants_keep_the_contract(workdir):
+    import pgflow_cli.sweep.campaign  # noqa: F401 - imported before the children fork, as the script does
+
+    campaign = fuzzing.fuzz_sweeps(30, SEED, workdir)
+    assert len(campaign.outcomes) == 30
     assert not campaign.failures(), _explain(campaign)
 
 

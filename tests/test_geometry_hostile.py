@@ -127,3 +127,13 @@ def test_the_wall_thickness_of_a_dense_file_comes_from_a_sample_of_its_faces(tmp
                                  panel=0.3)).scenario.buildings[0]
     _, thickness = mesh_file(building, tmp_path)
     assert thickness == pytest.approx(1.0, rel=0.01)     # the diameter
+
+
+def test_a_building_below_the_ground_is_refused_when_the_ground_is_a_wall(tmp_path):
+    # found by the fuzzer: check's table of the grown bodies raised from the image solver (exit 70)
+    line = _refused(_scene(tmp_path, "{name: b, shape: box, size: [1, 1, 2], center: [0, 2, -1]}"))
+    assert line.endswith("buildings[0].center: building 'b' reaches z = -1 m, below the ground (z = 0), which is "
+                         "a wall when guidance.ground is on: raise it or set ground: false"), line
+    path = _scene(tmp_path, "{name: b, shape: box, size: [1, 1, 2], center: [0, 2, -1]}")
+    path.write_text(path.read_text().replace("{panel_size: 0.25}", "{panel_size: 0.25, ground: false}"))
+    assert runner.invoke(app, ["check", str(path)]).exit_code == 0

@@ -63,6 +63,7 @@ def scene_of(source: Source, build: Callable[[Scenario], tuple[tuple, tuple]] | 
     scenario = source.validate()
     source.raise_first(_reference_problems(scenario))
     meshes, grown = _build_meshes(source, scenario, build)
+    source.raise_first(_ground_problems(scenario, meshes, grown))
     source.raise_first(_clearance_problems(scenario, meshes))
     warnings = tuple(source.warning(loc, message) for loc, message in _risks(scenario, meshes, grown))
     log.debug("%s: %d buildings in %d solids, %d drones, %d warnings", source.path, len(scenario.buildings),
@@ -185,6 +186,22 @@ def _nearest(point: Point, meshes: tuple[BuildingMesh, ...]) -> BuildingMesh:
 
     gaps = [float(clearance([point], [mesh.mesh])[0]) for mesh in meshes]
     return meshes[gaps.index(min(gaps))]
+
+
+def _ground_problems(scenario: Scenario, meshes: tuple[BuildingMesh, ...],
+                     grown: tuple[BuildingMesh, ...]) -> list[Problem]:
+    """With the ground on, z = 0 is a wall: no building (nor its grown body) may reach below it."""
+    if not scenario.guidance.ground:
+        return []
+    index_of = {building.name: i for i, building in enumerate(scenario.buildings)}
+    problems = []
+    for mesh in (*meshes, *grown):
+        lowest = float(mesh.mesh.bounds[0][2])
+        if lowest < -FLOOR_TOLERANCE_M:
+            problems.append((("buildings", index_of[mesh.names[0]], "center"),
+                             f"building {_label(mesh)} reaches z = {lowest:.3g} m, below the ground (z = 0), which "
+                             "is a wall when guidance.ground is on: raise it or set ground: false"))
+    return problems
 
 
 def _clearance_problems(scenario: Scenario, meshes: tuple[BuildingMesh, ...]) -> list[Problem]:
