@@ -164,3 +164,25 @@ def test_a_stored_scenario_with_other_drones_is_refused_under_resimulate(folder)
     code, stderr = _replay(folder, "--resimulate")
     assert code == 2, stderr
     assert any("its drones (red, green) are not the flight's (red, blue) in meta.json" in line for line in stderr), stderr
+
+
+def test_an_array_header_claiming_more_than_its_member_holds_is_refused(folder):
+    import io
+
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False,
+                                                  "shape": (10**12, 3)})
+    with zipfile.ZipFile(folder / "meshes.npz", "w") as archive:
+        archive.writestr("names.npy", _npy(np.array(["block"])))
+        archive.writestr("vertices_0.npy", header.getvalue() + bytes(72))
+        archive.writestr("faces_0.npy", _npy(np.array([[0, 1, 2]])))
+    line = _refused(folder)
+    assert "vertices_0.npy claims 24,000,000,000,000 bytes of data" in line, line
+
+
+def _npy(array: np.ndarray) -> bytes:
+    import io
+
+    buffer = io.BytesIO()
+    np.save(buffer, array)
+    return buffer.getvalue()

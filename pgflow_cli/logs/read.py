@@ -94,8 +94,11 @@ def read_meshes(folder: Path) -> tuple[MeshRecord, ...]:
         check_file(path, MAX_MESHES_BYTES, "meshes.npz")
         with zipfile.ZipFile(path) as archive:
             unpacked = sum(info.file_size for info in archive.infolist())
-        if unpacked > MAX_MESHES_BYTES:
-            raise ValueError(f"its arrays unpack to {unpacked:,} bytes, over the {MAX_MESHES_BYTES >> 20} MiB limit")
+            if unpacked > MAX_MESHES_BYTES:
+                raise ValueError(f"its arrays unpack to {unpacked:,} bytes, over the {MAX_MESHES_BYTES >> 20} MiB "
+                                 "limit")
+            for info in archive.infolist():
+                _check_array_header(archive, info)
         with np.load(path, allow_pickle=False) as data:
             names = [str(n) for n in data["names"]]
             records = tuple(MeshRecord(name, data[f"vertices_{i}"], data[f"faces_{i}"]) for i, name in enumerate(names))
@@ -111,6 +114,19 @@ def read_meshes(folder: Path) -> tuple[MeshRecord, ...]:
             raise LogError(f"{path}: building {record.name[:64]!r}: not a triangle mesh "
                            f"(vertices {v.shape} {v.dtype}, faces {f.shape} {f.dtype})")
     return records
+
+
+def _check_array_header(archive, info) -> None:
+    """Refuse an array whose .npy header claims more bytes than its member holds (numpy would allocate them)."""
+    with archive.open(info) as member:
+        version = np.lib.format.read_magic(member)
+        if version == (1, 0):
+            shape, _, dtype = np.lib.format.read_array_header_1_0(member)
+        else:
+            shape, _, dtype = np.lib.format.read_array_header_2_0(member)
+    claimed = math.prod(shape) * dtype.itemsize
+    if claimed > info.file_size:
+        raise ValueError(f"{info.filename} claims {claimed:,} bytes of data in a {info.file_size:,}-byte member")
 
 
 def _parse_row(fields: list[str], drone_index: dict[str, int]):
