@@ -273,13 +273,16 @@ def damage_folder(folder: Path, rng: random.Random, bomb: Path) -> str:
     if name == "meta.json" and kind in (3, 4):
         try:
             meta = json.loads(raw)
-        except ValueError:
+        except (ValueError, RecursionError):
             meta = {}
         meta = mutate_data(meta, rng)
         path.write_text(json.dumps(meta, allow_nan=True) if kind == 3 else "[" * 50_000 + "]" * 50_000)
         return f"{name}: mutated"
     if name == "scenario.yaml" and kind in (3, 4):
-        data = yaml.safe_load(raw.decode("utf-8", "replace")) or {}
+        try:
+            data = yaml.safe_load(raw.decode("utf-8", "replace")) or {}
+        except (yaml.YAMLError, RecursionError):
+            data = {}
         path.write_text(_dump(mutate_data(data, rng)) if kind == 3 else mutate_text(raw.decode(), rng))
         return f"{name}: mutated"
     if name == "meshes.npz" and kind in (3, 4, 5):
@@ -535,6 +538,11 @@ def main() -> None:
                 (part / "outcomes.json").write_text(json.dumps(
                     {"scenarios": [o.__dict__ for o in scen.outcomes], "logs": [o.__dict__ for o in logs.outcomes],
                      "sweeps": [o.__dict__ for o in sweeps.outcomes]}))
+            except BaseException:
+                import traceback
+
+                traceback.print_exc()   # the fuzzer's own failure: say so, not silently lose the worker
+                os._exit(3)
             finally:
                 os._exit(0)
         children.append(pid)

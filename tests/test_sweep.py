@@ -124,6 +124,14 @@ def scheduler(tmp_path_factory):
     ("scenario: scene.yaml\nruns: 2\nvary:\n  drones[0].name: {uniform: [0, 1]}\n",
      "sweep.yaml:4: vary.drones[0].name: uniform draws a number, but this key does not hold a number"),
     ("scenario: scene.yaml\nruns: 0\n", "sweep.yaml:2: runs: must be >= 1, got 0"),
+    # found by the fuzzer (issue 14): numpy overflowed on the draw; 9006 runs took minutes to plan
+    ("scenario: scene.yaml\nruns: 2\nvary:\n  drones[*].start: {jitter_m: 1.0e+308}\n",
+     "sweep.yaml:4: vary.drones[*].start.jitter_m: must be <= 100, got 1e+308"),
+    ("scenario: scene.yaml\nruns: 2\nvary:\n  sim.noise_std_m: {uniform: [-1.0e+308, 1.0e+308]}\n",
+     "sweep.yaml:4: vary.sim.noise_std_m.uniform[0]: must be >= -1e+09, got -1e+308"),
+    ("scenario: scene.yaml\nruns: 3\nvary:\n  guidance.speed: [" + ", ".join(["0.5"] * 3002) + "]\n",
+     "sweep.yaml:1: 3,002 cells x 3 runs is 9,006 runs, over the limit of 5,000 a sweep: split it into several "
+     "sweep files"),
     ("scenario: scene.yaml\nruns: 2\nvary:\n  drones[5].radius: [0.1]\n",
      "sweep.yaml:4: vary.drones[5].radius: drones has 2 entries, no [5]"),
     ("scenario: scene.yaml\nruns: 2\nvary:\n  guidance.speed: {jitter_m: 0.1}\n",

@@ -23,7 +23,9 @@ from pydantic.json_schema import SkipJsonSchema
 from pgflow_cli.scenario.load import ScenarioError, Source, did_you_mean, is_model, type_options
 from pgflow_cli.scenario.models import JSON_SCHEMA_DIALECT, Scenario
 
-MAX_RUNS = 100_000        # per cell
+MAX_RUNS = 5000           # per cell, and in all (cells x runs): planning 5000 runs takes seconds, not minutes
+MAX_JITTER_M = 100.0      # a jitter larger than any arena
+MAX_DRAW = 1e9            # uniform: both ends within this, so the range is a finite number
 MAX_CELLS = 10_000
 _PART = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[(?:\d+|\*)\])*)$")
 _INDEX = re.compile(r"\[(\d+|\*)\]")
@@ -40,9 +42,10 @@ class Variation(_Model):
     """How a varied key takes its values: exactly one of these (a plain list is short for ``grid``)."""
 
     grid: tuple[Any, ...] | None = Field(None, min_length=1, description="one cell per value; cells are every combination of the grids")
-    uniform: tuple[Number, Number] | None = Field(None, description="[low, high]: a number drawn uniformly, once per run")
+    uniform: tuple[Annotated[Number, Field(ge=-MAX_DRAW, le=MAX_DRAW)],
+                   Annotated[Number, Field(ge=-MAX_DRAW, le=MAX_DRAW)]] | None = Field(None, description="[low, high]: a number drawn uniformly, once per run")
     choice: tuple[Any, ...] | None = Field(None, min_length=1, description="one of these values, drawn once per run")
-    jitter_m: Number | None = Field(None, ge=0, description="a point moved by up to this much along each axis (uniform), "
+    jitter_m: Number | None = Field(None, ge=0, le=MAX_JITTER_M, description="a point moved by up to this much along each axis (uniform), "
                                                              "drawn per run and per entry, m")
 
     @model_validator(mode="after")
@@ -102,6 +105,12 @@ class Sweep(_Model):
     def _one_scene_source(self) -> "Sweep":
         if (self.scenario is None) == (self.family is None):
             raise ValueError("give exactly one of scenario (a file) and family (random scenes)")
+        cells = 1
+        for variation in self.vary.values():
+            cells *= len(variation.grid) if variation.grid is not None else 1
+        if cells * self.runs > MAX_RUNS:
+            raise ValueError(f"{cells:,} cells x {self.runs:,} runs is {cells * self.runs:,} runs, over the limit of "
+                             f"{MAX_RUNS:,} a sweep: split it into several sweep files")
         return self
 
 
