@@ -60,6 +60,8 @@ def check_file(path: Path, limit: int, what: str) -> int:
         info = path.stat()
     except OSError as exc:
         raise InputFileError(f"{shown(path)}: cannot read it: {exc.strerror or exc}", path=path) from None
+    except ValueError:   # a NUL in the name: no file system has such a file
+        raise InputFileError(f"{shown(path)!r}: not a file name (it holds a NUL character)", path=path) from None
     if stat.S_ISDIR(info.st_mode):
         raise InputFileError(f"{shown(path)}: is a folder, not {what}", path=path)
     if not stat.S_ISREG(info.st_mode):

@@ -129,6 +129,10 @@ def scheduler(tmp_path_factory):
      "sweep.yaml:4: vary.drones[*].start.jitter_m: must be <= 100, got 1e+308"),
     ("scenario: scene.yaml\nruns: 2\nvary:\n  sim.noise_std_m: {uniform: [-1.0e+308, 1.0e+308]}\n",
      "sweep.yaml:4: vary.sim.noise_std_m.uniform[0]: must be >= -1e+09, got -1e+308"),
+    ("scenario: \"a\\0b\"\nruns: 2\n",
+     "sweep.yaml:1: scenario: the scenario is invalid: 'TMP/a\\x00b': not a file name (it holds a NUL character)"),
+    ("family: {name: fair, drones: [2, 1000000000000000000000000000000]}\nruns: 2\n",
+     "sweep.yaml:1: family.drones[1]: must be <= 100, got 1000000000000000000000000000000"),
     ("scenario: scene.yaml\nruns: 3\nvary:\n  guidance.speed: [" + ", ".join(["0.5"] * 3002) + "]\n",
      "sweep.yaml:1: 3,002 cells x 3 runs is 9,006 runs, over the limit of 5,000 a sweep: split it into several "
      "sweep files"),
@@ -144,6 +148,7 @@ def test_a_bad_sweep_file_is_one_located_line_and_exit_2(tmp_path, text, expecte
     path = write_sweep(tmp_path, text)
     with pytest.raises(ScenarioError) as caught:
         load_campaign(path)
+    expected = expected.replace("TMP", str(tmp_path))
     assert str(caught.value) == f"{tmp_path}/{expected}"
     result = CliRunner().invoke(app, ["sweep", str(path), "--out", str(tmp_path / "out"), "--workers", "0"])
     assert result.exit_code == 2

@@ -67,14 +67,18 @@ def _grid_list(value: Any) -> Any:
     return {"grid": value} if isinstance(value, (list, tuple)) else value
 
 
+FamilyCount = Annotated[Whole, Field(ge=0, le=100)]      # a scenario holds at most 100 buildings
+ArenaSide = Annotated[Number, Field(gt=0, le=1000)]
+
+
 class Family(_Model):
     """A family of random scenes (pgflow_cli.families): each run flies the scene of its own seed."""
 
     name: Literal["fair"] = Field(description="fair: issue 12's random fair scenes (arena, 1-7 buildings, 2-8 crossing drones)")
-    buildings: tuple[Whole, Whole] = Field((1, 7), description="[fewest, most] buildings")
-    drones: tuple[Whole, Whole] = Field((2, 8), description="[fewest, most] drones")
-    arena_m: tuple[Number, Number, Number] = Field((10.0, 10.0, 4.0), description="arena size (x, y, z), m")
-    duration_s: Number = Field(90.0, gt=0, description="longest flight of a run, s")
+    buildings: tuple[FamilyCount, FamilyCount] = Field((1, 7), description="[fewest, most] buildings")
+    drones: tuple[FamilyCount, FamilyCount] = Field((2, 8), description="[fewest, most] drones")
+    arena_m: tuple[ArenaSide, ArenaSide, ArenaSide] = Field((10.0, 10.0, 4.0), description="arena size (x, y, z), m")
+    duration_s: Number = Field(90.0, gt=0, le=3600, description="longest flight of a run, s")
 
     @model_validator(mode="after")
     def _ranges(self) -> "Family":
