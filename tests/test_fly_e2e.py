@@ -157,7 +157,7 @@ def test_shipped_twin_full_rehearsal_arena_cli_and_fly_cli(tmp_path):
                 pass
     finally:
         arena.send_signal(signal.SIGINT)
-        arena.wait(timeout=20)
+        arena.wait(timeout=60)   # a loaded 2-core CI (the fuzz and Dask groups beside it) took over 20 s to shut down
         reader.join(timeout=5)
     arena_out = "".join(seen) + "".join(lines.queue)
     arena_err = arena.stderr.read()

@@ -37,8 +37,6 @@ def sweep(
     check_outputs(("--out", "logs", out), ("--plot", "plot", plot))
     if scheduler is not None and workers is not None:
         fail("--workers and --scheduler: give one (a scheduler has its own workers)")
-    if scheduler is not None and "://" not in scheduler:
-        fail(f"--scheduler {scheduler}: expected a Dask scheduler address like tcp://127.0.0.1:8786")
     if resume is not None and not resume.is_dir():
         fail(f"--resume {resume}: not a folder")
     from rich.console import Console
@@ -56,22 +54,14 @@ def sweep(
     errors = Console(stderr=True)
     bar = sweep_bar(errors)
     failed = [sum(1 for row in previous if not row["clean"])]
-    try:
-        with exit_on((OSError, ValueError), f"{scheduler or folder}: "), bar:
-            task = bar.add_task(campaign.name, total=len(campaign.specs), completed=len(previous),
-                                failed=failed[0])
+    with exit_on(OSError, f"{scheduler or folder}: "), bar:
+        task = bar.add_task(campaign.name, total=len(campaign.specs), completed=len(previous), failed=failed[0])
 
-            def arrived(row: dict) -> None:
-                failed[0] += not row["clean"]
-                bar.update(task, advance=1, failed=failed[0])
+        def arrived(row: dict) -> None:
+            failed[0] += not row["clean"]
+            bar.update(task, advance=1, failed=failed[0])
 
-            rows, lost = run_campaign(campaign, folder, previous, engine, arrived)
-    except KeyboardInterrupt:
-        from pgflow_cli.sweep.results import read_rows
-
-        kept = len(read_rows(folder / "runs.csv", campaign.header))   # Ctrl-C may fall between a row and the bar
-        fail(f"interrupted: {kept} of {len(campaign.specs)} runs kept in {folder}; "
-             f"pgflow sweep {sweep_file} --resume {folder} runs the rest", 130)
+        rows, lost = run_campaign(campaign, folder, previous, engine, arrived)
     console = Console()
     console.print(sweep_table(campaign.name, summarize(rows, campaign.grid_keys), campaign.grid_keys))
     refused = [row for row in rows if row["exit"] == 2]
