@@ -13,6 +13,7 @@ codes, the flight log, and what the fakes saw.
 from __future__ import annotations
 
 import json
+import os
 import queue
 import signal
 import socket
@@ -134,11 +135,16 @@ def report_numbers(label: str, folder: Path, wall_s: float) -> None:
 def test_shipped_twin_full_rehearsal_arena_cli_and_fly_cli(tmp_path):
     """`pgflow arena twin` + `pgflow fly twin --yes`: both drones fly out and back and land; the log replays."""
     scenario = load_scenario(TWIN)
+    # PYTHONFAULTHANDLER: should the arena not stop on SIGINT, SIGABRT makes it print every thread's stack
     arena = subprocess.Popen(pgflow("arena", str(TWIN), "--takeoff-s", str(TAKEOFF_S), "--duration", "150"),
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                             env={**os.environ, "PYTHONFAULTHANDLER": "1"})
     lines: queue.Queue[str] = queue.Queue()
-    reader = threading.Thread(target=lambda: [lines.put(line) for line in arena.stdout], daemon=True)
-    reader.start()
+    errors: list[str] = []       # drained as it comes: a full stderr pipe would block the arena's writers
+    readers = [threading.Thread(target=lambda: [lines.put(line) for line in arena.stdout], daemon=True),
+               threading.Thread(target=lambda: errors.extend(arena.stderr), daemon=True)]
+    for reader in readers:
+        reader.start()
     try:
         seen = []
         while not any("pgflow fly" in line for line in seen):
@@ -157,10 +163,18 @@ def test_shipped_twin_full_rehearsal_arena_cli_and_fly_cli(tmp_path):
                 pass
     finally:
         arena.send_signal(signal.SIGINT)
-        arena.wait(timeout=60)   # a loaded 2-core CI (the fuzz and Dask groups beside it) took over 20 s to shut down
-        reader.join(timeout=5)
+        try:
+            arena.wait(timeout=60)   # alone it stops in 0.2 s; a loaded 2-core CI once took over 20 s
+        except subprocess.TimeoutExpired:
+            arena.send_signal(signal.SIGABRT)
+            arena.wait(timeout=10)
+            for reader in readers:
+                reader.join(timeout=5)
+            pytest.fail("the arena did not stop within 60 s of SIGINT; its threads:\n" + "".join(errors)[-6000:])
+        for reader in readers:
+            reader.join(timeout=5)
     arena_out = "".join(seen) + "".join(lines.queue)
-    arena_err = arena.stderr.read()
+    arena_err = "".join(errors)
     assert flown.returncode == 0, flown.stdout + flown.stderr
     folder = only_log(tmp_path)
     flight = read_log(folder)

@@ -197,8 +197,11 @@ def test_bad_packets_are_counted_and_the_receiver_survives():
         for packet in bad:
             garbled.sendto(packet, client.local_address)
             stranger.sendto(packet, client.local_address)     # from anywhere else: dropped unread
-        assert _wait_until(lambda: client.stats().decode_errors == len(bad), 1.0), client.stats()
-        assert client.stats().foreign_packets == len(bad)
+        # The two streams interleave: wait for both counts, not one and then read the other.
+        def counted():
+            stats = client.stats()
+            return (stats.decode_errors, stats.foreign_packets) == (len(bad), len(bad))
+        assert _wait_until(counted, 5.0), client.stats()
         assert client.wait_for_frames(10, 1.0) and client.running
         assert client.latest()[1].tracking_valid
         assert server.clients == (client.local_address,)
