@@ -64,10 +64,13 @@ def test_a_scene_over_the_panel_budget_is_one_line(tmp_path, building, panel, wo
 def test_the_grown_bodies_have_their_own_budget(tmp_path):
     path = _scene(tmp_path, "{name: b, shape: box, size: [1, 1, 2], center: [0, 2, 0]}",
                   extra="guidance_extra: 0\n".replace("guidance_extra: 0\n", ""))
-    text = path.read_text().replace("{panel_size: 0.25}", "{panel_size: 0.25, standoff_margin: 100}")
+    text = path.read_text().replace("{panel_size: 0.25}", "{panel_size: 0.25, standoff_margin: 100, flow_panel_size: 0.25}")
     path.write_text(text)
     line = _refused(path)
-    assert "panels for guidance" in line and f"{MAX_GUIDANCE_PANELS:,}" in line, line
+    assert "panels for guidance" in line and f"{MAX_GUIDANCE_PANELS:,}" in line and "flow_panel_size" in line, line
+    # the automatic size coarsens the 200 m grown body to its budget instead
+    path.write_text(text.replace(", flow_panel_size: 0.25", ""))
+    assert runner.invoke(app, ["check", str(path)]).exit_code == 0
 
 
 def test_the_estimate_brackets_what_meshing_gives():

@@ -90,11 +90,12 @@ def scene_tables(scene) -> list:
     # the panels guidance solves: the grown bodies' faces, less their bases on the ground when it is a wall
     guidance_panels = sum(int(np.count_nonzero(~ground_faces(mesh.mesh.triangles))) if scenario.guidance.ground
                           else len(mesh.mesh.faces) for mesh in scene.guidance_meshes)
-    flow_panel = scenario.guidance.flow_panel_size or scenario.guidance.panel_size
+    sizes = sorted({round(mesh.panel_size, 3) for mesh in scene.guidance_meshes}) or [0.0]
+    flow_panel = f"{sizes[0]:g}" if len(sizes) == 1 else f"{sizes[0]:g} to {sizes[-1]:g}"
     buildings.caption = (f"closed: the mesh is watertight; thin: its thinnest part; merged: the buildings "
                          f"joined into it. {sum(len(mesh.mesh.faces) for mesh in scene.meshes)} panels in all; "
                          f"guidance solves {guidance_panels} panels of the bodies grown by {standoff(scenario):g} m "
-                         f"(panel size {flow_panel:g} m)")
+                         f"(panel size {flow_panel} m)")
 
     drones = _table("drones")
     for column in ("name", "start", "goals / follow", "radius m", "tello", "body"):

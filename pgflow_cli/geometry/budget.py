@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, Sequence
 
+from pgflow_cli.geometry.resolution import flow_panel_sizes
 from pgflow_cli.geometry.shapes import grown, min_thickness, shape_of
 from pgflow_cli.geometry.solid import GeometryError, effective_panel
 
@@ -37,7 +38,7 @@ MAX_MESH_PANELS = 60_000
 """The buildings' meshes (``guidance.panel_size``), the whole scene."""
 
 MAX_GUIDANCE_PANELS = 10_000
-"""The grown bodies guidance solves for (``guidance.flow_panel_size``, else ``panel_size``), the whole scene."""
+"""The grown bodies guidance solves for (at ``guidance.flow_panel_size``), the whole scene."""
 
 _COARSE_PANEL_M = 1e6   # a panel larger than any building: the coarsest solid of each shape
 
@@ -47,6 +48,14 @@ def panel_key(scenario: Scenario, standoff_m: float) -> str:
     if standoff_m > 0 and scenario.guidance.flow_panel_size is not None:
         return "guidance.flow_panel_size"
     return "guidance.panel_size"
+
+
+def panel_sizes(scenario: Scenario, standoff_m: float = 0.0) -> list[float]:
+    """Each building's panel size, m: guidance.panel_size for the meshes, the grown bodies' own for ``standoff_m`` > 0."""
+    if standoff_m > 0:
+        return flow_panel_sizes(scenario, standoff_m,
+                                lambda b, h: estimate(b, h, scenario.base_dir, standoff_m)[0])
+    return [float(scenario.guidance.panel_size)] * len(scenario.buildings)
 
 
 def estimate(building, panel_size: float, base_dir, standoff_m: float = 0.0) -> tuple[float, float]:
@@ -69,14 +78,13 @@ def check_budget(scenario: Scenario, standoff_m: float = 0.0) -> None:
     buildings = scenario.buildings
     if not buildings:
         return
-    panel_size = (scenario.guidance.flow_panel_size or scenario.guidance.panel_size) if standoff_m > 0 \
-        else scenario.guidance.panel_size
-    estimates = [estimate(b, panel_size, scenario.base_dir, standoff_m) for b in buildings]
+    sizes = panel_sizes(scenario, standoff_m)
+    estimates = [estimate(b, h, scenario.base_dir, standoff_m) for b, h in zip(buildings, sizes)]
     total = sum(count for count, _ in estimates)
     limit, what = _limit(standoff_m)
     if not total <= ESTIMATE_SLACK * limit:   # NaN and infinity fail too
         worst = max(range(len(buildings)), key=lambda i: estimates[i][0] if math.isfinite(estimates[i][0]) else math.inf)
-        raise GeometryError(_over(buildings[worst], estimates[worst], panel_size, total, limit, what,
+        raise GeometryError(_over(buildings[worst], estimates[worst], sizes[worst], total, limit, what,
                                   panel_key(scenario, standoff_m)), [buildings[worst].name])
 
 

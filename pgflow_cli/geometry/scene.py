@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import trimesh
 
-from pgflow_cli.geometry.budget import check_budget, check_panels
+from pgflow_cli.geometry.budget import check_budget, check_panels, panel_sizes
 from pgflow_cli.geometry.remesh import finish
 from pgflow_cli.geometry.shapes import grown, min_thickness, shape_of
 from pgflow_cli.geometry.solid import GeometryError, effective_panel, touching, union
@@ -94,14 +94,12 @@ def scene_meshes(scenario: "Scenario", standoff_m: float = 0.0) -> tuple[Buildin
     per scenario: treat the meshes as read-only.  A scene over its panel budget
     (:mod:`pgflow_cli.geometry.budget`) is refused before it is meshed.  With ``standoff_m`` > 0 the
     buildings are first :func:`grown` by it (the bodies guidance solves for,
-    meshed at guidance.flow_panel_size where set); grown buildings that come
+    meshed at guidance.flow_panel_size: :mod:`pgflow_cli.geometry.resolution`); grown buildings that come
     to touch are fused like touching buildings.
     """
     buildings = scenario.buildings
-    guidance = scenario.guidance
-    panel_size = (guidance.flow_panel_size or guidance.panel_size) if standoff_m > 0 else guidance.panel_size
     check_budget(scenario, standoff_m)
-    solids = [_world_solid(b, panel_size, scenario.base_dir, standoff_m) for b in buildings]
+    solids = [_world_solid(b, h, scenario.base_dir, standoff_m) for b, h in zip(buildings, panel_sizes(scenario, standoff_m))]
     parent = list(range(len(buildings)))
 
     def root(i: int) -> int:

@@ -132,10 +132,10 @@ class GuidanceConfig(_Model):
     arrival_radius: PositiveFloat = Field(0.15, description="a goal is reached within this distance, m")
     braking_distance: PositiveFloat = Field(0.5, description="speed ramps down linearly inside this distance of the goal, m")
     panel_size: Length = Field(0.25, description="target edge length of building panels, m")
-    flow_panel_size: Length | None = Field(
-        None, description="target edge length of the panels of the grown bodies guidance solves for, m; null: panel_size. "
-                          "Grown walls are thicker by twice the standoff, so they allow coarser panels, and the solve per "
-                          "step costs the square of their count")
+    flow_panel_size: Literal["auto"] | Length | None = Field(
+        "auto", description="target edge length of the panels of the grown bodies guidance solves for, m; auto: each grown body's "
+                            "own (two panels across its thinnest wall, narrowest opening or tightest radius, at most 0.5 m, the scene "
+                            "coarsened to about 3000 panels); null: panel_size. The set-up and each step cost grow with their count")
     freestream: Point = Field((0.0, 0.0, 0.0), description="uniform onset flow, m/s")
     ground: Flag = Field(True, description="treat z = 0 as a wall (method of images)")
     target_strength: PositiveFloat = Field(1.0, description="scale of the goal sink strength d^3 (paper Eq. 7)")

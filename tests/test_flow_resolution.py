@@ -1,0 +1,81 @@
+"""guidance.flow_panel_size: auto -- each grown body's panel size follows its own geometry, and what it costs.
+
+The cost is measured as the angle between the commands at the automatic size
+and at half of it (pgflow_cli.resolution), at points along the drones' legs.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pgflow_cli.geometry import GeometryError, scene_meshes
+from pgflow_cli.geometry.budget import MAX_GUIDANCE_PANELS
+from pgflow_cli.geometry.resolution import AUTO_PANELS, FEATURE_PANELS, MAX_AUTO_PANEL_M, feature_length
+from pgflow_cli.resolution import direction_errors
+from pgflow_cli.scenario import load_scene, standoff
+from pgflow_cli.scenario.models import Scenario
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+
+
+def _scenario(buildings, panel_size=0.25, **guidance) -> Scenario:
+    return Scenario.model_validate({
+        "name": "auto", "arena": {"bounds": [[-4.5, -4.5, 0], [4.5, 4.5, 4]]},
+        "guidance": {"panel_size": panel_size, **guidance}, "buildings": buildings,
+        "drones": [{"name": "red", "start": [-3, 0.2, 1], "goals": [[3, -0.2, 1]]},
+                   {"name": "blue", "start": [0.3, -3, 1.2], "goals": [[-0.2, 3, 0.8]]}]})
+
+
+BOX = {"name": "b", "shape": "box", "size": [1, 1, 2], "center": [0, 0, 0]}
+
+
+def test_auto_follows_the_grown_body_not_the_clearance_mesh():
+    fine = _scenario([BOX], panel_size=0.05)
+    meshes = scene_meshes(fine, standoff(fine))
+    # a 1 x 1 x 2 m box grown by 0.25 m: 1.5 m is its smallest feature, so the cap sets the size
+    assert meshes[0].panel_size == pytest.approx(MAX_AUTO_PANEL_M)
+    assert len(meshes[0].mesh.faces) < 1000
+    old = _scenario([BOX], panel_size=0.05, flow_panel_size=None)       # null: the clearance mesh's size
+    with pytest.raises(GeometryError, match="over the limit of 10,000.*raise guidance.panel_size"):
+        scene_meshes(old, standoff(old))
+
+
+def test_auto_resolves_a_ring_by_its_hole_and_tube():
+    ring = {"name": "r", "shape": "torus", "major_radius": 0.9, "minor_radius": 0.15, "center": [0, 0, 1.5],
+            "axis": [1, 0, 0]}
+    scenario = _scenario([ring])
+    # grown by 0.25 m: tube radius 0.4 m, hole 1.0 m across
+    assert feature_length(scenario.buildings[0], standoff(scenario), scenario.base_dir) == pytest.approx(0.4)
+    assert scene_meshes(scenario, standoff(scenario))[0].panel_size == pytest.approx(min(0.4 / FEATURE_PANELS,
+                                                                                          MAX_AUTO_PANEL_M))
+
+
+def test_auto_keeps_a_crowded_scene_within_its_budget():
+    towers = [{"name": f"t{i}", "shape": "cylinder", "radius": 0.2, "height": 3.0, "center": [x, y, 0]}
+              for i, (x, y) in enumerate((x, y) for x in (-3, -1.5, 0, 1.5, 3) for y in (-3, -1.5, 0, 1.5, 3))]
+    scenario = _scenario(towers)
+    meshes = scene_meshes(scenario, standoff(scenario))
+    # coarsened past the geometry's own choice (0.225 m, half the grown radius) to the budget's estimate,
+    # which thin cylinders' meshing overshoots by 2.7x (8100 panels): still within the hard limit
+    assert min(m.panel_size for m in meshes) > 0.3
+    assert AUTO_PANELS < sum(len(m.mesh.faces) for m in meshes) <= MAX_GUIDANCE_PANELS
+
+
+@pytest.mark.parametrize("name, median_deg, p99_deg", [("paper_s2_gate.yaml", 0.5, 2.0),
+                                                        ("paper_s1_hexagon.yaml", 0.5, 3.0)])
+def test_auto_costs_little_command_direction_on_shipped_scenarios(name, median_deg, p99_deg):
+    # measured: gate median 0.09, p99 0.96; hexagon median 0.05, p99 2.38 degrees
+    angles, facts = direction_errors(load_scene(SCENARIOS / name).scenario)
+    assert facts["reference_panels"] > 2.5 * facts["panels"]
+    assert len(angles) > 150
+    assert np.median(angles) <= median_deg and np.percentile(angles, 99) <= p99_deg
+
+
+def test_auto_costs_little_command_direction_around_a_fine_box_and_a_gate():
+    gate = {"name": "g", "shape": "gate", "width": 1.6, "height": 1.8, "thickness": 0.2, "depth": 0.3,
+            "center": [0, 1.5, 0]}
+    angles, facts = direction_errors(_scenario([dict(BOX, center=[0, -1.5, 0]), gate], panel_size=0.05))
+    assert facts["panels"] < 3000
+    # measured: median 0.14, p99 2.85 degrees (the 0.25 m cap on the boxes' faces sets the tail)
+    assert np.median(angles) <= 0.5 and np.percentile(angles, 99) <= 3.0
