@@ -82,9 +82,11 @@ class PanelSolver:
         self.panels = Panels.from_triangles(tri)
         self.sources = self.panels.concatenate(self.panels.mirrored()) if self.ground else self.panels
         n = len(self.panels)
-        influence = panel_normal_influence(self.panels, self.sources, far_factor)
-        matrix = influence[:, :n] + influence[:, n:] if self.ground else influence
-        matrix[np.arange(n), np.arange(n)] -= influence[np.arange(n), np.arange(n)] - 0.5
+        # the images' columns are added to the panels' own as they come: two n x n arrays at most, not three
+        matrix = panel_normal_influence(self.panels, self.panels, far_factor)
+        matrix[np.arange(n), np.arange(n)] = 0.5
+        if self.ground:
+            matrix += panel_normal_influence(self.panels, self.panels.mirrored(), far_factor)
         self.matrix = matrix
         self._lu = scipy.linalg.lu_factor(matrix, check_finite=False)
         self._inverse_t: np.ndarray | None = None
