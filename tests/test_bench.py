@@ -151,3 +151,17 @@ def test_bench_report_renders_as_tables_and_json(tiny_report):
     assert "scale mode" in text and f"{tiny_report.scale_errors[1].max_angle_deg:.3f}" in text
     data = json.loads(json.dumps(tiny_report.as_dict()))
     assert data["cases"][2]["buildings"] == 2 and data["scale"][0]["drones"] == 6
+
+
+def test_setup_bench_times_a_block_refuses_past_the_limit_and_renders():
+    from pgflow_cli.bench_setup import run_setup_bench
+    from pgflow_cli.cli.render import setup_table
+    from pgflow_cli.geometry.budget import MAX_GUIDANCE_PANELS
+
+    report = run_setup_bench(targets=(300, 2 * MAX_GUIDANCE_PANELS), city=False)
+    small, large = report.results
+    assert 200 < small.panels < 500 and small.method in ("exact", "coupled")
+    assert small.cold_s > 0 and small.reference_s > 0 and small.peak_mib > 0.1
+    assert large.panels > MAX_GUIDANCE_PANELS and large.cold_s is None and "MAX_GUIDANCE_PANELS" in large.refused
+    assert len(report.load) == 3 and report.as_dict()["results"][1]["refused"] == large.refused
+    assert setup_table(report).row_count == 2

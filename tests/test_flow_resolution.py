@@ -79,3 +79,23 @@ def test_auto_costs_little_command_direction_around_a_fine_box_and_a_gate():
     assert facts["panels"] < 3000
     # measured: median 0.14, p99 2.85 degrees (the 0.25 m cap on the boxes' faces sets the tail)
     assert np.median(angles) <= 0.5 and np.percentile(angles, 99) <= 3.0
+
+
+def test_check_prints_the_set_up_estimate_for_the_panels_guidance_solves(tmp_path):
+    from typer.testing import CliRunner
+
+    from pgflow_cli.cli import app
+    from pgflow_cli.guidance.build import setup_estimate
+
+    path = tmp_path / "box.yaml"
+    path.write_text("name: box\narena: {bounds: [[-4.5, -4.5, 0], [4.5, 4.5, 4]]}\nguidance: {panel_size: 0.05}\n"
+                    "buildings:\n  - {name: b, shape: box, size: [1, 1, 2], center: [0, 0, 0]}\n"
+                    "drones:\n  - {name: red, start: [-3, 0, 1], goals: [[3, 0, 1]]}\n", encoding="utf-8")
+    result = CliRunner().invoke(app, ["check", str(path)], env={"COLUMNS": "200"})
+    assert result.exit_code == 0, result.output
+    text = " ".join(result.output.split())
+    assert "(panel size 0.25 m); its set-up takes about 2 s and" in text, text
+    # the fit reproduces what pgflow bench --setup measured (2184 panels: 3.3 s, 165 MiB; 5628: 12.4 s, 1037 MiB)
+    for panels, seconds, mib in ((2184, 3.3, 165), (5628, 12.4, 1037)):
+        estimate_s, estimate_bytes = setup_estimate(panels)
+        assert estimate_s == pytest.approx(seconds, rel=0.2) and estimate_bytes / 2**20 == pytest.approx(mib, rel=0.2)

@@ -11,6 +11,9 @@ def bench(
     quick: bool = typer.Option(False, "--quick", help="half the cases, fewer repeats, a smaller GEMM and scale-mode "
                                                       "city: about 25 s on a quiet machine"),
     json_out: bool = typer.Option(False, "--json", help="print the results as one JSON object instead of tables"),
+    setup: bool = typer.Option(False, "--setup", help="time guidance's set-up instead (cold and from the disk cache, "
+                                                      "peak memory) at ~2 000, 5 000 and 20 000 panels and on ten "
+                                                      "boxes with 100 drones: about a minute"),
 ) -> None:
     """Time one guidance step for 1-100 drones among 1-10 buildings against the paper's algorithm, and the scale mode.
 
@@ -23,6 +26,17 @@ def bench(
     from pgflow_cli.bench import run_bench
 
     errors = Console(stderr=True)
+    if setup:
+        from pgflow_cli.bench_setup import run_setup_bench
+        from pgflow_cli.cli.render import setup_table
+
+        with errors.status("bench") as status:
+            setup_report = run_setup_bench(lambda message: status.update(f"bench: {message}"))
+        if json_out:
+            typer.echo(json.dumps(setup_report.as_dict(), indent=2))
+        else:
+            Console(width=max(Console().width, BENCH_WIDTH)).print(setup_table(setup_report))
+        return
     with errors.status("bench") as status:
         report = run_bench(quick=quick, progress=lambda message: status.update(f"bench: {message}"))
     if json_out:

@@ -72,6 +72,7 @@ def scene_tables(scene) -> list:
     import numpy as np
 
     from pgflow_cli.flow import ground_faces
+    from pgflow_cli.guidance.build import setup_estimate
     from pgflow_cli.scenario import WaypointMotion, motion, standoff
     from pgflow_cli.scenario.load import format_point as xyz
 
@@ -91,11 +92,13 @@ def scene_tables(scene) -> list:
     guidance_panels = sum(int(np.count_nonzero(~ground_faces(mesh.mesh.triangles))) if scenario.guidance.ground
                           else len(mesh.mesh.faces) for mesh in scene.guidance_meshes)
     sizes = sorted({round(mesh.panel_size, 3) for mesh in scene.guidance_meshes}) or [0.0]
+    setup_s, setup_bytes = setup_estimate(guidance_panels)
     flow_panel = f"{sizes[0]:g}" if len(sizes) == 1 else f"{sizes[0]:g} to {sizes[-1]:g}"
     buildings.caption = (f"closed: the mesh is watertight; thin: its thinnest part; merged: the buildings "
                          f"joined into it. {sum(len(mesh.mesh.faces) for mesh in scene.meshes)} panels in all; "
                          f"guidance solves {guidance_panels} panels of the bodies grown by {standoff(scenario):g} m "
-                         f"(panel size {flow_panel} m)")
+                         f"(panel size {flow_panel} m); its set-up takes about {setup_s:.0f} s and "
+                         f"{setup_bytes / 2**20:.0f} MiB cold (an estimate for a 2-core machine)")
 
     drones = _table("drones")
     for column in ("name", "start", "goals / follow", "radius m", "tello", "body"):
@@ -329,4 +332,26 @@ def sweep_table(name: str, summaries, grid_keys):
                       f"{100 * low:.0f}-{100 * high:.0f} %", str(cell.refused) if cell.refused else "",
                       metres(cell.time_to_last_goal_s).replace(".00", ".0") if math.isfinite(cell.time_to_last_goal_s)
                       else "-", metres(cell.min_separation_m), metres(cell.min_clearance_m), f"{cell.wall_s:.2f}")
+    return table
+
+
+def setup_table(report):
+    """A rich table of a set-up bench report (pgflow_cli.bench_setup), the machine's load in its caption."""
+    load = ", ".join(f"{v:.1f}" for v in report.load)
+    table = _table("guidance set-up, cold (disk cache off)",
+                   caption=f"s: cold set-up; MiB: peak numpy memory during it; dense s: the old dense path "
+                           f"(solver exact) where it fits; warm s: read back from the disk cache; step: one step "
+                           f"of every drone's command, median. Load average {load} (a shared machine)")
+    for column in ("case", "panels", "solver", "s", "MiB", "dense s", "warm s", "step ms"):
+        table.add_column(column, justify="left" if column == "case" else "right")
+
+    def cell(value, scale=1.0, digits=1):
+        return "-" if value is None else f"{scale * value:.{digits}f}"
+
+    for r in report.results:
+        if r.refused:
+            table.add_row(r.case, f"{r.panels:,}", r.refused, "", "", "", "", "")
+            continue
+        table.add_row(r.case, f"{r.panels:,}", r.method, cell(r.cold_s), cell(r.peak_mib, digits=0),
+                      cell(r.reference_s), cell(r.warm_s, digits=2), cell(r.step_ms))
     return table

@@ -26,6 +26,22 @@ if TYPE_CHECKING:
     from pgflow_cli.scenario.models import GuidanceConfig
 
 
+#: The cold set-up of n panels (coupled solve) takes about FIXED + PER_N2 n^2 + PER_N3 n^3 seconds and
+#: BYTES_PER_N2 n^2 bytes at its peak: fitted to ``pgflow bench --setup`` on the shared 2-core host
+#: (2184 panels: 3.3 s, 165 MiB; 5628: 12.4 s, 1037 MiB; load 1.9): assembly and compression go as
+#: n^2, the LU and the dense inverse as n^3.
+SETUP_FIXED_S = 1.5
+SETUP_S_PER_N2 = 2.0e-7
+SETUP_S_PER_N3 = 3.5e-11
+SETUP_BYTES_PER_N2 = 34.0
+
+
+def setup_estimate(panels: int) -> tuple[float, float]:
+    """(seconds, bytes): about what a cold guidance set-up of ``panels`` panels costs on a 2-core machine."""
+    n = float(panels)
+    return SETUP_FIXED_S + SETUP_S_PER_N2 * n**2 + SETUP_S_PER_N3 * n**3, SETUP_BYTES_PER_N2 * n**2
+
+
 def solver_method(config: GuidanceConfig, panels: int) -> str:
     """The solver guidance.solver asks for, ``auto`` resolved by the panel count."""
     if config.solver != "auto":
