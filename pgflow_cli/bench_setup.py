@@ -3,7 +3,7 @@
 Each case meshes a scene's grown bodies, then times ``Guidance`` built from
 them with the disk cache off (cold) and, for the issue's ten-box scene, read
 back from a fresh cache folder (warm), with the peak of the memory numpy
-allocated during the build (tracemalloc). Cases: one 1.9 x 1.9 x 2.55 m
+allocated during a second, traced build (tracemalloc slows the first). Cases: one 1.9 x 1.9 x 2.55 m
 grown block at the flow panel size that gives about 2 000, 5 000 and 20 000
 panels (the old dense path, solver ``exact``, timed beside where it fits), and
 ten 1 x 1 x 2 m boxes at panel_size 0.3 with the automatic flow panel size and
@@ -68,17 +68,26 @@ def _restore(previous: str | None) -> None:
         os.environ["PGFLOW_CACHE_DIR"] = previous
 
 
-def _built(make: Callable[[], object], cache: str | None = None) -> tuple[object, float, float]:
-    """(the object, wall seconds, peak MiB numpy allocated) of ``make()`` with the cache at ``cache`` (None: off)."""
+def _built(make: Callable[[], object], cache: str | None = None, traced: bool = True) -> tuple[object, float, float]:
+    """(the object, wall seconds, peak MiB numpy allocated) of ``make()`` with the cache at ``cache`` (None: off).
+
+    The time comes from a run of its own: tracemalloc slows Python-heavy code (a cache read by 2-3x), so
+    with ``traced`` the peak is taken from a second, traced build.
+    """
     previous = _cache_off(cache)
     try:
-        tracemalloc.start()
         start = time.perf_counter()
         made = make()
         seconds = time.perf_counter() - start
-        peak = tracemalloc.get_traced_memory()[1] / 2**20
+        peak = math.nan
+        if traced:
+            tracemalloc.start()
+            try:
+                make()
+                peak = tracemalloc.get_traced_memory()[1] / 2**20
+            finally:
+                tracemalloc.stop()
     finally:
-        tracemalloc.stop()
         _restore(previous)
     return made, seconds, peak
 
@@ -107,7 +116,7 @@ def _block_case(target: int) -> SetupResult:
     guidance, seconds, peak = _built(lambda: Guidance(triangles, GuidanceConfig()))
     reference = None
     if len(triangles) <= REFERENCE_PANELS:
-        reference = _built(lambda: Guidance(triangles, GuidanceConfig(solver="exact")))[1]
+        reference = _built(lambda: Guidance(triangles, GuidanceConfig(solver="exact")), traced=False)[1]
     return SetupResult(case, len(triangles), guidance.method, seconds, peak, reference_s=reference)
 
 
@@ -135,8 +144,9 @@ def _city_case() -> SetupResult:
 
     guidance, seconds, peak = _built(build)
     with tempfile.TemporaryDirectory() as folder:
-        _built(build, folder)
-        warm = _built(lambda: Guidance.from_scenario(scenario, scene_meshes(scenario, standoff(scenario))), folder)[1]
+        _built(build, folder, traced=False)
+        warm = _built(lambda: Guidance.from_scenario(scenario, scene_meshes(scenario, standoff(scenario))), folder,
+                      traced=False)[1]
     with guidance.threads():
         step = timed(lambda: guidance.commands(scene.positions, scene.goals), 20)
     return SetupResult("ten 1x1x2 m boxes, panel_size 0.3, 100 drones", len(guidance.triangles), guidance.method,

@@ -94,8 +94,8 @@ def test_check_prints_the_set_up_estimate_for_the_panels_guidance_solves(tmp_pat
     result = CliRunner().invoke(app, ["check", str(path)], env={"COLUMNS": "200"})
     assert result.exit_code == 0, result.output
     text = " ".join(result.output.split())
-    assert "(panel size 0.25 m); its set-up takes about 2 s and" in text, text
-    # the fit reproduces what pgflow bench --setup measured (2184 panels: 3.3 s, 165 MiB; 5628: 12.4 s, 1037 MiB)
-    for panels, seconds, mib in ((2184, 3.3, 165), (5628, 12.4, 1037)):
+    assert "(panel size 0.25 m); its set-up takes about 1 s and" in text, text
+    # the fit reproduces what pgflow bench --setup measured (2184 panels: 1.7 s, 165 MiB; 5628: 8.9 s, 1037 MiB)
+    for panels, seconds, mib in ((2184, 1.7, 165), (5628, 8.9, 1037)):
         estimate_s, estimate_bytes = setup_estimate(panels)
         assert estimate_s == pytest.approx(seconds, rel=0.2) and estimate_bytes / 2**20 == pytest.approx(mib, rel=0.2)

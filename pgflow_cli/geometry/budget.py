@@ -13,7 +13,7 @@ The limits: :data:`MAX_MESH_PANELS` for the buildings' own meshes (clearance
 and contacts: meshing 66 000 triangles takes ~6 s here), and
 :data:`MAX_GUIDANCE_PANELS` for the grown bodies guidance solves for (its
 set-up holds several dense n x n matrices: ~34 bytes x n^2 measured, 3.2 GiB and
-about a minute at 10 000 panels: guidance.build.setup_estimate).
+about 40 s at 10 000 panels: guidance.build.setup_estimate).
 """
 
 from __future__ import annotations

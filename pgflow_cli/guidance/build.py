@@ -28,11 +28,11 @@ if TYPE_CHECKING:
 
 #: The cold set-up of n panels (coupled solve) takes about FIXED + PER_N2 n^2 + PER_N3 n^3 seconds and
 #: BYTES_PER_N2 n^2 bytes at its peak: fitted to ``pgflow bench --setup`` on the shared 2-core host
-#: (2184 panels: 3.3 s, 165 MiB; 5628: 12.4 s, 1037 MiB; load 1.9): assembly and compression go as
-#: n^2, the LU and the dense inverse as n^3.
-SETUP_FIXED_S = 1.5
-SETUP_S_PER_N2 = 2.0e-7
-SETUP_S_PER_N3 = 3.5e-11
+#: (2184 panels: 1.7 s, 165 MiB; 5628: 8.9 s, 1037 MiB; load 1.8): assembly and compression go as
+#: n^2, the LU and the dense inverse as n^3 (measured apart: 5.5-6.5 s of the 5628-panel set-up).
+SETUP_FIXED_S = 0.8
+SETUP_S_PER_N2 = 8.7e-8
+SETUP_S_PER_N3 = 3.0e-11
 SETUP_BYTES_PER_N2 = 34.0
 
 
