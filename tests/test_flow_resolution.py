@@ -65,7 +65,7 @@ def test_auto_keeps_a_crowded_scene_within_its_budget():
 @pytest.mark.parametrize("name, median_deg, p99_deg", [("paper_s2_gate.yaml", 0.5, 2.0),
                                                         ("paper_s1_hexagon.yaml", 0.5, 3.0)])
 def test_auto_costs_little_command_direction_on_shipped_scenarios(name, median_deg, p99_deg):
-    # measured: gate median 0.09, p99 0.96; hexagon median 0.05, p99 2.38 degrees
+    # measured: gate median 0.02, p99 0.48; hexagon median 0.05, p99 2.38 degrees
     angles, facts = direction_errors(load_scene(SCENARIOS / name).scenario)
     assert facts["reference_panels"] > 2.5 * facts["panels"]
     assert len(angles) > 150
@@ -99,3 +99,18 @@ def test_check_prints_the_set_up_estimate_for_the_panels_guidance_solves(tmp_pat
     for panels, seconds, mib in ((2184, 1.7, 165), (5628, 8.9, 1037)):
         estimate_s, estimate_bytes = setup_estimate(panels)
         assert estimate_s == pytest.approx(seconds, rel=0.2) and estimate_bytes / 2**20 == pytest.approx(mib, rel=0.2)
+
+
+def test_the_guidance_stage_states_the_panels_and_the_estimate():
+    import dataclasses
+
+    from pgflow_cli.cli.progress import GUIDANCE_STAGE, guidance_stage
+    from pgflow_cli.guidance.build import setup_estimate
+
+    scene = load_scene(SCENARIOS / "paper_s2_gate.yaml")
+    text = guidance_stage(scene)
+    assert text.startswith("building the guidance: ") and " panels, about " in text and "MiB" in text, text
+    panels = int(text.split(": ")[1].split(" panels")[0].replace(",", ""))
+    # 1254 grown faces, less the posts' bases on the ground
+    assert 1000 < panels < 1254 and f"about {setup_estimate(panels)[0]:.0f} s" in text
+    assert guidance_stage(dataclasses.replace(scene, guidance_meshes=())) == GUIDANCE_STAGE

@@ -14,6 +14,20 @@ from typing import Iterator, Sequence
 
 #: The stage that can take half a minute the first time, and why.
 GUIDANCE_STAGE = "building the guidance (the first run also compiles numba, ~30 s)"
+
+
+def guidance_stage(scene) -> str:
+    """The guidance stage's text for a checked scene: the panels it solves and the set-up's estimated cost."""
+    from pgflow_cli.guidance.build import setup_estimate, solved_panels
+
+    panels = solved_panels(scene.guidance_meshes, scene.scenario.guidance.ground)
+    if not panels:
+        return GUIDANCE_STAGE
+    seconds, size = setup_estimate(panels)
+    return (f"building the guidance: {panels:,} panels, about {seconds:.0f} s and {size / 2**20:.0f} MiB "
+            f"(the first run also compiles numba, ~30 s)")
+
+
 #: Event kinds a plain view does not print one by one (a busy machine overruns many ticks; the summary counts them).
 QUIET_KINDS = frozenset({"overrun"})
 

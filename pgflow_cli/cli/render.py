@@ -69,10 +69,7 @@ def scene_summary(scenario) -> str:
 
 def scene_tables(scene) -> list:
     """Rich tables of a checked scene: buildings (meshes), drones, targets; each fits 80 columns."""
-    import numpy as np
-
-    from pgflow_cli.flow import ground_faces
-    from pgflow_cli.guidance.build import setup_estimate
+    from pgflow_cli.guidance.build import setup_estimate, solved_panels
     from pgflow_cli.scenario import WaypointMotion, motion, standoff
     from pgflow_cli.scenario.load import format_point as xyz
 
@@ -89,8 +86,7 @@ def scene_tables(scene) -> list:
                           "yes" if mesh.mesh.is_watertight else "[red]no[/]", f"{mesh.mesh.volume:.3f}",
                           f"{mesh.min_thickness:.3g}", panel, ", ".join(mesh.names[1:]) or "-")
     # the panels guidance solves: the grown bodies' faces, less their bases on the ground when it is a wall
-    guidance_panels = sum(int(np.count_nonzero(~ground_faces(mesh.mesh.triangles))) if scenario.guidance.ground
-                          else len(mesh.mesh.faces) for mesh in scene.guidance_meshes)
+    guidance_panels = solved_panels(scene.guidance_meshes, scenario.guidance.ground)
     sizes = sorted({round(mesh.panel_size, 3) for mesh in scene.guidance_meshes}) or [0.0]
     setup_s, setup_bytes = setup_estimate(guidance_panels)
     flow_panel = f"{sizes[0]:g}" if len(sizes) == 1 else f"{sizes[0]:g} to {sizes[-1]:g}"

@@ -42,6 +42,12 @@ def setup_estimate(panels: int) -> tuple[float, float]:
     return SETUP_FIXED_S + SETUP_S_PER_N2 * n**2 + SETUP_S_PER_N3 * n**3, SETUP_BYTES_PER_N2 * n**2
 
 
+def solved_panels(meshes, ground: bool) -> int:
+    """How many panels guidance solves for the grown ``meshes`` (BuildingMesh): their faces, less those on z = 0 with ``ground``."""
+    return sum(int(np.count_nonzero(~flow.ground_faces(m.mesh.triangles))) if ground else len(m.mesh.faces)
+               for m in meshes)
+
+
 def solver_method(config: GuidanceConfig, panels: int) -> str:
     """The solver guidance.solver asks for, ``auto`` resolved by the panel count."""
     if config.solver != "auto":
