@@ -2,7 +2,7 @@
 
 :func:`direction_errors` builds a scenario's guidance twice, at its
 ``guidance.flow_panel_size`` and at a finer reference (every body at
-``refine`` times the finest size the scene uses), and returns the angle
+``refine`` times the finest size the scene uses, solver ``coupled``), and returns the angle
 between the two commands at sample points: along each drone's legs (start to
 goal, goal to goal) with seeded sideways and vertical offsets, outside every
 grown body by at least the guard distance. The drones' own sources are left
@@ -49,10 +49,13 @@ def direction_errors(scenario, refine: float = 0.5, seed: int = 0) -> tuple[np.n
     margin = standoff(scenario)
     meshes = scene_meshes(scenario, margin)
     finest = min(m.panel_size for m in meshes)
-    fine_config = scenario.guidance.model_copy(update={"flow_panel_size": refine * finest})
+    # the reference couples every body with every other whatever its size (auto would take the scale mode)
+    fine_config = scenario.guidance.model_copy(update={"flow_panel_size": refine * finest, "solver": "coupled"})
     fine_scenario = scenario.model_copy(update={"guidance": fine_config})
     fine_meshes = scene_meshes(fine_scenario, margin)
     x, g = leg_points(scenario, seed)
+    if not len(x):
+        raise ValueError(f"scenario {scenario.name!r}: no drone has goals to measure the command direction along")
     outside = ClearanceField([m.mesh for m in fine_meshes])(x) > scenario.guidance.guard_distance
     x, g = x[outside], g[outside]
     commands = []

@@ -35,7 +35,7 @@ def test_auto_follows_the_grown_body_not_the_clearance_mesh():
     meshes = scene_meshes(fine, standoff(fine))
     # a 1 x 1 x 2 m box grown by 0.25 m: 1.5 m is its smallest feature, so the cap sets the size
     assert meshes[0].panel_size == pytest.approx(MAX_AUTO_PANEL_M)
-    assert len(meshes[0].mesh.faces) < 1000
+    assert len(meshes[0].mesh.faces) < 1500
     old = _scenario([BOX], panel_size=0.05, flow_panel_size=None)       # null: the clearance mesh's size
     with pytest.raises(GeometryError, match="over the limit of 10,000.*raise guidance.panel_size"):
         scene_meshes(old, standoff(old))
@@ -56,29 +56,27 @@ def test_auto_keeps_a_crowded_scene_within_its_budget():
               for i, (x, y) in enumerate((x, y) for x in (-3, -1.5, 0, 1.5, 3) for y in (-3, -1.5, 0, 1.5, 3))]
     scenario = _scenario(towers)
     meshes = scene_meshes(scenario, standoff(scenario))
-    # coarsened past the geometry's own choice (0.225 m, half the grown radius) to the budget's estimate,
+    # coarsened past the geometry's own choice (the 0.2 m cap; half the grown radius is 0.225 m) to the budget's estimate,
     # which thin cylinders' meshing overshoots by 2.7x (8100 panels): still within the hard limit
     assert min(m.panel_size for m in meshes) > 0.3
     assert AUTO_PANELS < sum(len(m.mesh.faces) for m in meshes) <= MAX_GUIDANCE_PANELS
 
 
 @pytest.mark.parametrize("name, median_deg, p99_deg", [("paper_s2_gate.yaml", 0.5, 2.0),
-                                                        ("paper_s1_hexagon.yaml", 0.5, 3.0)])
+                                                        ("paper_s1_hexagon.yaml", 0.5, 2.0)])
 def test_auto_costs_little_command_direction_on_shipped_scenarios(name, median_deg, p99_deg):
-    # measured: gate median 0.02, p99 0.48; hexagon median 0.05, p99 2.38 degrees
+    # measured: gate median 0.02, p99 0.35 (1746 panels); hexagon median 0.02, p99 0.93 (1044 panels)
     angles, facts = direction_errors(load_scene(SCENARIOS / name).scenario)
     assert facts["reference_panels"] > 2.5 * facts["panels"]
     assert len(angles) > 150
     assert np.median(angles) <= median_deg and np.percentile(angles, 99) <= p99_deg
 
 
-def test_auto_costs_little_command_direction_around_a_fine_box_and_a_gate():
-    gate = {"name": "g", "shape": "gate", "width": 1.6, "height": 1.8, "thickness": 0.2, "depth": 0.3,
-            "center": [0, 1.5, 0]}
-    angles, facts = direction_errors(_scenario([dict(BOX, center=[0, -1.5, 0]), gate], panel_size=0.05))
-    assert facts["panels"] < 3000
-    # measured: median 0.14, p99 2.85 degrees (the 0.25 m cap on the boxes' faces sets the tail)
-    assert np.median(angles) <= 0.5 and np.percentile(angles, 99) <= 3.0
+def test_auto_costs_little_command_direction_around_a_box_at_a_fine_clearance_mesh():
+    angles, facts = direction_errors(_scenario([BOX], panel_size=0.05))
+    # measured: 1448 panels against 5064, median 0.02, p99 0.34 degrees
+    assert facts["panels"] < 2000 and facts["reference_panels"] > 3 * facts["panels"]
+    assert np.median(angles) <= 0.5 and np.percentile(angles, 99) <= 2.0
 
 
 def test_check_prints_the_set_up_estimate_for_the_panels_guidance_solves(tmp_path):
@@ -94,7 +92,7 @@ def test_check_prints_the_set_up_estimate_for_the_panels_guidance_solves(tmp_pat
     result = CliRunner().invoke(app, ["check", str(path)], env={"COLUMNS": "200"})
     assert result.exit_code == 0, result.output
     text = " ".join(result.output.split())
-    assert "(panel size 0.25 m); its set-up takes about 1 s and" in text, text
+    assert "(panel size 0.2 m); its set-up takes about 1 s and" in text, text
     # the fit reproduces what pgflow bench --setup measured (2184 panels: 1.7 s, 165 MiB; 5628: 8.9 s, 1037 MiB)
     for panels, seconds, mib in ((2184, 1.7, 165), (5628, 8.9, 1037)):
         estimate_s, estimate_bytes = setup_estimate(panels)
@@ -111,6 +109,6 @@ def test_the_guidance_stage_states_the_panels_and_the_estimate():
     text = guidance_stage(scene)
     assert text.startswith("building the guidance: ") and " panels, about " in text and "MiB" in text, text
     panels = int(text.split(": ")[1].split(" panels")[0].replace(",", ""))
-    # 1254 grown faces, less the posts' bases on the ground
-    assert 1000 < panels < 1254 and f"about {setup_estimate(panels)[0]:.0f} s" in text
+    # 1746 grown faces, less the posts' bases on the ground
+    assert 1500 < panels < 1746 and f"about {setup_estimate(panels)[0]:.0f} s" in text
     assert guidance_stage(dataclasses.replace(scene, guidance_meshes=())) == GUIDANCE_STAGE

@@ -26,10 +26,10 @@ if TYPE_CHECKING:
 FEATURE_PANELS = 2.0
 
 #: The coarsest automatic panel, m: the faces of large grown blocks keep a few panels per metre.
-MAX_AUTO_PANEL_M = 0.25
+MAX_AUTO_PANEL_M = 0.2
 
 #: The automatic sizes are coarsened together until the scene's estimate is at most this many panels.
-AUTO_PANELS = 3000
+AUTO_PANELS = 2200
 
 
 def feature_length(building, standoff_m: float, base_dir) -> float:
