@@ -112,3 +112,20 @@ def test_the_guidance_stage_states_the_panels_and_the_estimate():
     # 1746 grown faces, less the posts' bases on the ground
     assert 1500 < panels < 1746 and f"about {setup_estimate(panels)[0]:.0f} s" in text
     assert guidance_stage(dataclasses.replace(scene, guidance_meshes=())) == GUIDANCE_STAGE
+
+
+@pytest.mark.parametrize("value", ["fine", "0.0001", "true", "[0.2]", "2000"])
+def test_a_bad_flow_panel_size_is_one_located_line(tmp_path, value):
+    from typer.testing import CliRunner
+
+    from pgflow_cli.cli import app
+
+    path = tmp_path / "bad.yaml"
+    path.write_text("name: bad\narena: {bounds: [[-4.5, -4.5, 0], [4.5, 4.5, 4]]}\n"
+                    f"guidance: {{flow_panel_size: {value}}}\n"
+                    "drones:\n  - {name: red, start: [-3, 0, 1], goals: [[3, 0, 1]]}\n", encoding="utf-8")
+    result = CliRunner().invoke(app, ["check", str(path)])
+    assert result.exit_code == 2
+    assert result.stderr.startswith(f"{path}:3: guidance.flow_panel_size: expected auto, null or a panel size "
+                                    "from 0.001 to 1000 m, got "), result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1

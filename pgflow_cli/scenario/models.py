@@ -168,6 +168,15 @@ class GuidanceConfig(_Model):
     blas_threads: Annotated[int, Field(ge=1), BeforeValidator(_whole)] | None = Field(1, description="BLAS threads during a guidance step (its matrix products are small: more threads "
                                                           "synchronise more than they gain); null leaves BLAS as configured")
 
+    @field_validator("flow_panel_size", mode="wrap")
+    @classmethod
+    def _auto_or_length(cls, value: Any, handler):
+        try:
+            return handler(value)
+        except ValueError:   # one line for the union, not one per branch
+            raise ValueError(f"expected auto, null or a panel size from {MIN_LENGTH_M:g} to {MAX_LENGTH_M:g} m, "
+                             f"got {value!r}") from None
+
     @model_validator(mode="after")
     def _horizontal_over_ground(self) -> GuidanceConfig:
         if self.ground and self.freestream[2] != 0.0:
