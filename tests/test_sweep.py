@@ -156,6 +156,19 @@ def test_a_bad_sweep_file_is_one_located_line_and_exit_2(tmp_path, text, expecte
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("options, expected", [
+    (["--scheduler", "localhost:8786"], "--scheduler localhost:8786: expected a Dask scheduler address like "
+                                        "tcp://127.0.0.1:8786"),
+    (["--scheduler", "tcp://127.0.0.1:8786", "--workers", "2"], "--workers and --scheduler: give one (a scheduler "
+                                                                 "has its own workers)"),
+])
+def test_bad_engine_options_are_one_line_and_exit_2(tmp_path, options, expected):
+    path = write_sweep(tmp_path)
+    result = CliRunner().invoke(app, ["sweep", str(path), "--out", str(tmp_path / "out"), *options])
+    assert result.exit_code == 2 and result.output.strip() == expected
+    assert not (tmp_path / "out").exists()
+
+
 def test_the_sweep_schema_lists_its_keys():
     result = CliRunner().invoke(app, ["schema", "--sweep"])
     schema = json.loads(result.output)
@@ -289,3 +302,47 @@ def test_the_wilson_interval_matches_its_closed_form():
     assert wilson_interval(0, 2) == pytest.approx((0.0, 0.6576), abs=1e-4)
     assert wilson_interval(8, 10) == pytest.approx((0.4902, 0.9433), abs=1e-4)
     assert wilson_interval(10, 10)[1] == pytest.approx(1.0) and wilson_interval(0, 0) == (0.0, 1.0)
+
+
+@pytest.mark.parametrize("workers", ["0", "1"])
+def test_ctrl_c_keeps_the_finished_runs_and_says_how_to_resume(tmp_path, workers):
+    """The first Ctrl-C starts no new run (in process) or cancels the runs not yet arrived (a cluster)."""
+    path = write_sweep(tmp_path, runs=20)
+    process = subprocess.Popen([sys.executable, "-m", "pgflow_cli", "sweep", str(path), "--out", str(tmp_path / "out"),
+                                "--workers", workers], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        rows_file = None
+        while time.monotonic() < deadline and process.poll() is None:
+            found = list((tmp_path / "out").glob("*/runs.csv"))
+            if found and len(found[0].read_text().splitlines()) >= 2:
+                rows_file = found[0]
+                break
+            time.sleep(0.1)
+        assert rows_file is not None, process.communicate()
+        process.send_signal(signal.SIGINT)
+        _, stderr = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    folder = rows_file.parent
+    kept = read_rows(rows_file, load_campaign(path).header)
+    assert process.returncode == 130 and 1 <= len(kept) < 40, stderr
+    assert len({(row["cell"], row["run"]) for row in kept}) == len(kept)
+    assert stderr.strip().splitlines()[-1] == (f"interrupted: {len(kept)} of 40 runs kept in {folder}; "
+                                               f"pgflow sweep {path} --resume {folder} runs the rest")
+    import pyarrow.parquet as pq
+
+    assert len(pq.read_table(folder / "runs.parquet")) == len(kept)
+
+
+def test_the_sweep_bench_times_every_way_on_the_same_runs():
+    """pgflow bench --sweep: the reference and the sweep fly the same runs; rates and overheads are finite."""
+    result = CliRunner().invoke(app, ["bench", "--sweep", "--runs", "2", "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output[result.output.index("{"):])
+    assert report["runs"] == 2 and report["reference_s_per_run"] > 0
+    ways = [report["in_process"], *report["clusters"]]
+    assert [entry["workers"] for entry in report["clusters"]] == [1, 2]
+    for entry in ways:
+        assert entry["runs_per_min"] > 0 and math.isfinite(entry["overhead_pct_of_run"])

@@ -11,14 +11,27 @@ def bench(
     quick: bool = typer.Option(False, "--quick", help="half the cases, fewer repeats, a smaller GEMM and scale-mode "
                                                       "city: about 25 s on a quiet machine"),
     json_out: bool = typer.Option(False, "--json", help="print the results as one JSON object instead of tables"),
+    sweep: bool = typer.Option(False, "--sweep", help="instead: a sweep's runs per minute in process and on 1 and 2 "
+                                                      "Dask workers against a plain run_sim loop"),
+    runs: int = typer.Option(8, "--runs", metavar="N", min=1, max=200, help="runs of the paper's first scenario "
+                                                                            "for --sweep"),
 ) -> None:
     """Time one guidance step for 1-100 drones among 1-10 buildings against the paper's algorithm, and the scale mode.
 
-    Scenes are generated from a fixed seed; the full run takes a few minutes.
+    Scenes are generated from a fixed seed; the full run takes a few minutes. --sweep times the sweep
+    engine instead (about a minute with 8 runs on a quiet 2-core machine).
     """
     import json
 
     from rich.console import Console
+
+    if sweep:
+        from pgflow_cli.sweep.bench import bench_sweep, summary_lines
+
+        with Console(stderr=True).status(f"bench --sweep: {runs} runs, four ways"):
+            result = bench_sweep(runs=runs)
+        typer.echo(json.dumps(result, indent=2) if json_out else "\n".join(summary_lines(result)))
+        return
 
     from pgflow_cli.bench import run_bench
 

@@ -21,6 +21,7 @@ import typer
 
 EXIT_OK, EXIT_FLIGHT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 EXIT_INTERNAL = 70   # EX_SOFTWARE: a bug of ours, never an answer to the input
+EXIT_INTERRUPTED = 130   # 128 + SIGINT, as shells report a Ctrl-C
 DEBUG_VAR = "PGFLOW_DEBUG"
 """Set to 1 to see Python warnings and the traceback of an internal error."""
 
@@ -102,7 +103,7 @@ def guarded(run: Callable[[], object]) -> NoReturn:
         code = exc.code
     except KeyboardInterrupt:
         typer.echo("interrupted", err=True)
-        code = 130
+        code = EXIT_INTERRUPTED
     except OSError as exc:
         if exc.errno == errno.EPIPE:
             _silence_stdout()

@@ -3,17 +3,40 @@
 from __future__ import annotations
 
 import os
+import signal
+import threading
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Optional
+from typing import Iterator, Optional
 
 import typer
 
-from pgflow_cli.cli.errors import EXIT_FLIGHT_FAILED, EXIT_OK, exit_on, fail
+from pgflow_cli.cli.errors import EXIT_FLIGHT_FAILED, EXIT_INTERRUPTED, EXIT_OK, exit_on, fail
 from pgflow_cli.cli.outputs import check_outputs, make_parent
 
 
 def _cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+@contextmanager
+def _first_ctrl_c_stops(stop: threading.Event, errors) -> Iterator[None]:
+    """While the runs go: the first Ctrl-C sets ``stop`` (no run starts after it), a second one interrupts.
+
+    A flag, not an exception: the rows and files of the runs that finished are written whole whatever
+    the sweep was doing when the key was pressed."""
+    def first(signum, frame) -> None:
+        stop.set()
+        errors.print("stopping: no new run starts; Ctrl-C again to stop at once", highlight=False)
+        signal.signal(signal.SIGINT, previous)
+
+    previous = signal.signal(signal.SIGINT, first)
+    try:
+        yield
+    except KeyboardInterrupt:        # the second Ctrl-C: what finished is kept all the same
+        stop.set()
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def sweep(
@@ -37,6 +60,8 @@ def sweep(
     check_outputs(("--out", "logs", out), ("--plot", "plot", plot))
     if scheduler is not None and workers is not None:
         fail("--workers and --scheduler: give one (a scheduler has its own workers)")
+    if scheduler is not None and "://" not in scheduler:
+        fail(f"--scheduler {scheduler}: expected a Dask scheduler address like tcp://127.0.0.1:8786")
     if resume is not None and not resume.is_dir():
         fail(f"--resume {resume}: not a folder")
     from rich.console import Console
@@ -54,14 +79,20 @@ def sweep(
     errors = Console(stderr=True)
     bar = sweep_bar(errors)
     failed = [sum(1 for row in previous if not row["clean"])]
-    with exit_on(OSError, f"{scheduler or folder}: "), bar:
+    stop = threading.Event()
+    with exit_on((OSError, ValueError), f"{scheduler or folder}: "), bar, _first_ctrl_c_stops(stop, errors):
         task = bar.add_task(campaign.name, total=len(campaign.specs), completed=len(previous), failed=failed[0])
 
         def arrived(row: dict) -> None:
+            kept.append(row)
             failed[0] += not row["clean"]
             bar.update(task, advance=1, failed=failed[0])
 
-        rows, lost = run_campaign(campaign, folder, previous, engine, arrived)
+        kept = list(previous)
+        rows, lost = run_campaign(campaign, folder, previous, engine, arrived, stop=stop)
+    if stop.is_set():
+        fail(f"interrupted: {len(kept)} of {len(campaign.specs)} runs kept in {folder}; "
+             f"pgflow sweep {sweep_file} --resume {folder} runs the rest", EXIT_INTERRUPTED)
     console = Console()
     console.print(sweep_table(campaign.name, summarize(rows, campaign.grid_keys), campaign.grid_keys))
     refused = [row for row in rows if row["exit"] == 2]

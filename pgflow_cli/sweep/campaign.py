@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -88,8 +89,12 @@ def open_folder(campaign: Campaign, out: Path, resume: Path | None) -> tuple[Pat
 
 def run_campaign(campaign: Campaign, folder: Path, previous: list[dict], engine: Engine,
                  on_row: Callable[[dict], None] = lambda row: None,
-                 on_start: Callable[[object], None] = lambda client: None) -> tuple[list[dict], int]:
-    """Fly the runs of ``campaign`` that ``previous`` lacks into ``folder``; (every row, in run order; runs lost)."""
+                 on_start: Callable[[object], None] = lambda client: None,
+                 stop: threading.Event | None = None) -> tuple[list[dict], int]:
+    """Fly the runs of ``campaign`` that ``previous`` lacks into ``folder``; (every row, in run order; runs lost).
+
+    Once ``stop`` is set no more runs start (see :func:`pgflow_cli.sweep.engine.run_sweep`); the rows are those
+    that finished."""
     done = {(row["cell"], row["run"]) for row in previous}
     missing = [spec for spec in campaign.specs if spec.key not in done]
     with ResultsWriter(folder, campaign.header, previous) as writer:
@@ -97,6 +102,6 @@ def run_campaign(campaign: Campaign, folder: Path, previous: list[dict], engine:
             writer.add(row)
             on_row(row)
 
-        lost = run_sweep(missing, folder, engine, arrived, on_start)
+        lost = run_sweep(missing, folder, engine, arrived, on_start, stop)
         rows = sorted(writer.rows, key=lambda row: (row["cell"], row["run"]))
     return rows, lost

@@ -21,6 +21,7 @@ import json
 import logging
 import re
 import shutil
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -33,6 +34,7 @@ log = logging.getLogger(__name__)
 
 SCENES_PER_WORKER = 16        # meshes a worker keeps; a family's sweep flies a new scene every run
 PLUGIN_NAME = "pgflow-scenes"
+POLL_S = 0.05                 # how often the results are looked at while none has arrived
 EXIT_CLEAN, EXIT_NOT_CLEAN, EXIT_REFUSED = 0, 1, 2
 
 
@@ -145,27 +147,41 @@ class Engine:
 
 def _client(engine: Engine):
     """(client, cluster or None): connected to ``engine``'s scheduler, or to a LocalCluster started here."""
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     if engine.scheduler is not None:
         return Client(engine.scheduler, timeout="10s"), None
-    cluster = LocalCluster(n_workers=engine.workers, threads_per_worker=1, processes=True, host=engine.host,
-                           dashboard_address=None, silence_logs=logging.ERROR)
+    cluster = local_cluster(engine.workers, engine.host)
     return Client(cluster), cluster
+
+
+def local_cluster(workers: int, host: str = "127.0.0.1"):
+    """An embedded Dask cluster of ``workers`` one-thread processes, every server of it (the scheduler's
+    HTTP one too, on a free port: 8787 may be another sweep's) listening on ``host`` only."""
+    from distributed import LocalCluster
+
+    return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host=host,
+                        dashboard_address=f"{host}:0", silence_logs=logging.ERROR)
 
 
 def run_sweep(specs: Sequence[RunSpec], out: Path, engine: Engine,
               on_row: Callable[[dict], None] = lambda row: None,
-              on_start: Callable[[object], None] = lambda client: None) -> int:
+              on_start: Callable[[object], None] = lambda client: None,
+              stop: threading.Event | None = None) -> int:
     """Fly ``specs`` (those not to be skipped already) and hand each row to ``on_row`` as it arrives.
 
     Returns how many runs were lost (their task failed on every worker it was tried on: Dask's
     ``allowed-failures``); ``on_start`` gets the Dask client once the runs are submitted (tests kill a worker).
+    Once ``stop`` is set (Ctrl-C) no run starts: in process the run under way finishes first; on a cluster
+    the runs not yet arrived are cancelled (their rows are not written, so ``--resume`` runs them).
     """
     out = Path(out).resolve()
+    stop = stop or threading.Event()
     if engine.scheduler is None and engine.workers == 0:
         cache = SceneCache()
         for spec in specs:
+            if stop.is_set():
+                break
             on_row(fly_run(spec, out, cache))
         return 0
     from distributed import as_completed
@@ -178,15 +194,22 @@ def run_sweep(specs: Sequence[RunSpec], out: Path, engine: Engine,
         futures = [client.submit(run_task, spec, str(out), key=f"pgflow-run-{tag}-c{spec.cell}-r{spec.run}",
                                  pure=False, retries=1) for spec in specs]
         on_start(client)
-        for future in as_completed(futures):
-            try:
-                row = future.result()
-            except Exception as exc:      # noqa: BLE001 - a task that failed everywhere: counted, not fatal
-                lost += 1
-                log.warning("%s: lost (%s: %s)", future.key, type(exc).__name__, exc)
-            else:
-                on_row(row)
-            future.release()
+        arriving = as_completed(futures)
+        while not arriving.is_empty() and not stop.is_set():
+            batch = arriving.next_batch(block=False)
+            if not batch:
+                stop.wait(POLL_S)
+            for future in batch:
+                try:
+                    row = future.result()
+                except Exception as exc:      # noqa: BLE001 - a task that failed everywhere: counted, not fatal
+                    lost += 1
+                    log.warning("%s: lost (%s: %s)", future.key, type(exc).__name__, exc)
+                else:
+                    on_row(row)
+                future.release()
+        if stop.is_set():
+            client.cancel([future for future in futures if not future.done()])
     finally:
         client.close()
         if cluster is not None:
