@@ -29,12 +29,11 @@ import numpy as np
 from pgflow_cli.dynamics import TelloDynamics
 from pgflow_cli.rc import RC_LIMIT, body_velocity, enu_velocity, wrap_angle
 from pgflow_cli.scenario.models import SimConfig
-from pgflow_cli.tello_sdk import MOVES, READS, SdkCommand, SdkError, parse_command
+from pgflow_cli.tello_sdk import (MOVES, READS, TELLO_COMMAND_PORT, TELLO_STATE_PORT, SdkCommand, SdkError,
+                                  parse_command)
 
 log = logging.getLogger(__name__)
 
-TELLO_COMMAND_PORT = 8889   # Tello SDK: the drone listens for commands here
-TELLO_STATE_PORT = 8890     # Tello SDK: state goes to this port of the client until `port` changes it
 GRAVITY_MPS2 = 9.81
 TOF_MIN_CM = 10             # a Tello's time-of-flight sensor reads 10 cm on the ground
 _RECV_BYTES = 2048

@@ -31,12 +31,14 @@ import logging
 import math
 import threading
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 
 import numpy as np
 
+from pgflow_cli.deadman import DeadMan
 from pgflow_cli.loop import Event, GuidanceLaw, LoopResult, State, TickRecord, WallClock
 from pgflow_cli.missions import MissionConfig
 from pgflow_cli.mocap import MocapPoses, MocapSample, mocap_counters, sample_bodies
@@ -44,6 +46,7 @@ from pgflow_cli.natnet import describe_stream
 from pgflow_cli.run import open_log, prepare, scenario_loop, viewed
 from pgflow_cli.safety import (EmergencyStop, FlightInterrupts, Geofence, LandSwitch, MocapWatchdog, PreflightRefused,
                                ProximityAlarm, Refusal, TickClearance, check_batteries, check_mocap)
+from pgflow_cli.tello_sdk import TELLO_COMMAND_PORT
 
 if TYPE_CHECKING:
     from pgflow_cli.loop import FlightRecorder
@@ -330,11 +333,14 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
     with open_log(setup, out_dir, seed=None, source="fly-dry-run" if dry_run else "fly", command_line=command_line,
                   extra=extra) as writer:
         recorder = SummaryRecorder(viewed(writer, view), mocap, on_event, on_status)
+        # fly killed or frozen from take-off on: the switch hovers and lands every drone (pgflow_cli.deadman)
+        deadman = DeadMan([(d.tello.ip, TELLO_COMMAND_PORT) for d in scenario.drones if d.tello is not None])
         # a landing drone lost this long is down by its own land manoeuvre: its mission is over
         loop = scenario_loop(setup, source=mocap, sink=sink, monitors=monitors, clearance=clearance,
                              lost=lambda: mocap.lost_for(cfg.mocap_land_age_s + cfg.lost_landing_s),
-                             recorder=recorder, clock=WallClock(), on_tick=on_tick)
-        with FlightInterrupts(sink, switch) as interrupts:
+                             recorder=recorder, clock=WallClock(),
+                             on_tick=on_tick if dry_run else chain_ticks(deadman.beat, on_tick))
+        with FlightInterrupts(sink, switch) as interrupts, nullcontext() if dry_run else deadman:
             try:
                 takeoff_error = None
                 if not dry_run:
@@ -376,6 +382,17 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
     (writer.folder / "flight.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     log.info("fly %s: %s, %d ticks, log in %s", scenario.name, outcome, recorder.ticks, writer.folder)
     return FlyRun(writer.folder, outcome, result, summary, dry_run)
+
+
+def chain_ticks(*callbacks: Callable[[float], None] | None) -> Callable[[float], None]:
+    """One ``on_tick`` callback calling each of ``callbacks`` that is not None, in order."""
+    present = [callback for callback in callbacks if callback is not None]
+
+    def tick(t: float) -> None:
+        for callback in present:
+            callback(t)
+
+    return tick
 
 
 def _summary(recorder: SummaryRecorder, mocap: MocapPoses, sink: TelloCommands, rate_hz: float,

@@ -13,6 +13,9 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+TELLO_COMMAND_PORT = 8889   # Tello SDK: the drone listens for commands here
+TELLO_STATE_PORT = 8890     # Tello SDK: state goes to this port of the client until `port` changes it
+
 #: an integer argument as the SDK writes them: optional sign, at most 5 digits (no exponent, no 1e23)
 _INTEGER = re.compile(r"[+-]?\d{1,5}")
 #: longest argument list any command takes (``curve``: 7 numbers and a mission pad)

@@ -288,7 +288,7 @@ def arena(
     import time
 
     from pgflow_cli.arena import ArenaError, ArenaFaults, VirtualArena, parse_mocap_drop, parse_nan_pose, parse_push
-    from pgflow_cli.fake_tello import TELLO_COMMAND_PORT
+    from pgflow_cli.tello_sdk import TELLO_COMMAND_PORT
     from pgflow_cli.natnet import describe_stream
     from pgflow_cli.scenario.load import format_point
 
