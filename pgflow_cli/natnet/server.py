@@ -10,11 +10,12 @@ from typing import TYPE_CHECKING, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from .commands import answer_request
 from .decode import decode_header, decode_message
 from .encode import (encode_echo_response, encode_frame_of_data, encode_model_definitions, encode_request,
                      encode_server_info, encoder_version)
-from .messages import (DEFAULT_COMMAND_PORT, DEFAULT_DATA_PORT, DEFAULT_MULTICAST_GROUP, RIGID_BODY_TRACKING_VALID,
-                       FrameOfData, MessageId, ModelDefinitions, NatNetDecodeError, NatNetVersion, RigidBody,
+from .messages import (DEFAULT_COMMAND_PORT, DEFAULT_DATA_PORT, DEFAULT_MULTICAST_GROUP, FRAME_IS_RECORDING,
+                       RIGID_BODY_TRACKING_VALID, FrameOfData, MessageId, ModelDefinitions, NatNetDecodeError, NatNetVersion, RigidBody,
                        RigidBodyDescription, ServerInfo)
 from .udp import (DECODE_ERROR_LOG_EVERY, JOIN_TIMEOUT_S, MAX_DATAGRAM, POLL_S, describe_stream, send_datagram,
                   udp_socket)
@@ -39,11 +40,19 @@ class MotiveServer:
 
     Binds its command socket to ``(address, command_port)`` (0 picks a free
     port), answers CONNECT/DISCOVERY with SERVERINFO, REQUEST_MODELDEF with
-    MODELDEF, ECHOREQUEST with ECHORESPONSE, and streams FRAMEOFDATA at
-    ``rate_hz`` in the ``natnet_version`` layout, (3, 0) or (4, 1):
+    MODELDEF, ECHOREQUEST with ECHORESPONSE, a text REQUEST as
+    :func:`~.commands.answer_request` says (``Bitstream,X.Y`` switches the
+    stream's NatNet version for every client, ``StartRecording`` sets the frames'
+    recording flag, take playback is refused, an unknown string answers
+    UNRECOGNIZED_REQUEST), and streams FRAMEOFDATA at ``rate_hz`` in the
+    ``natnet_version`` layout, (3, 0) or (4, 1):
 
     * unicast: to every client endpoint that sent CONNECT or a keep-alive in
       the last ``client_timeout_s``, from the command socket, as Motive does;
+      an endpoint is sent SERVERINFO before it is streamed to (a keep-alive from
+      an endpoint not known is answered SERVERINFO first), and after a
+      ``Bitstream`` switch every unicast client gets the new SERVERINFO before
+      the first frame in the new layout;
     * multicast: to ``(group, data_port)`` out of the interface ``address``
       (a 127.0.0.x address keeps it on loopback).
 
@@ -77,6 +86,7 @@ class MotiveServer:
         self._stop = threading.Event()
         self._frames_sent = 0
         self._pose_errors = 0
+        self._recording = False
         self._sockets: list[socket.socket] = []
         try:
             self._command = udp_socket()
@@ -128,7 +138,9 @@ class MotiveServer:
 
     @property
     def natnet_version(self) -> NatNetVersion:
-        return self._version
+        """The layout frames are streamed in now (a client's ``Bitstream`` request may have changed it)."""
+        with self._lock:
+            return self._version
 
     @property
     def frames_sent(self) -> int:
@@ -141,9 +153,8 @@ class MotiveServer:
             return tuple(self._clients)
 
     def server_info(self) -> ServerInfo:
-        return ServerInfo(self._app_name, self._app_version, (*self._version, 0, 0),
-                          clock_frequency_hz=_SERVER_CLOCK_HZ, data_port=self._data_port,
-                          multicast=self._multicast, multicast_group=self._group)
+        with self._lock:
+            return self._current_info()
 
     def model_definitions(self) -> ModelDefinitions:
         names = self._names if self._names is not None else {i: f"rb{i}" for i in sorted(self._seen_ids)}
@@ -186,23 +197,31 @@ class MotiveServer:
             except Exception:
                 log.exception("server: failed to answer %s:%d", sender[0], sender[1])
 
+    def _current_info(self) -> ServerInfo:
+        """SERVERINFO as of now (the caller holds the lock)."""
+        return ServerInfo(self._app_name, self._app_version, (*self._version, 0, 0),
+                          clock_frequency_hz=_SERVER_CLOCK_HZ, data_port=self._data_port,
+                          multicast=self._multicast, multicast_group=self._group)
+
     def _answer(self, packet: bytes, sender: tuple[str, int]) -> None:
         message_id, payload = decode_header(packet)
         now = time.monotonic()
-        if message_id == MessageId.CONNECT:
+        if message_id in (MessageId.CONNECT, MessageId.KEEPALIVE):
+            with self._lock:
+                known = sender in self._clients
+            if message_id == MessageId.CONNECT or not known:
+                # SERVERINFO goes out before the endpoint joins the stream: no frame can reach it first
+                send_datagram(self._command, encode_server_info(self.server_info()), sender)
             with self._lock:
                 self._clients[sender] = now
-            send_datagram(self._command, encode_server_info(self.server_info()), sender)
         elif message_id == MessageId.DISCOVERY:
             send_datagram(self._command, encode_server_info(self.server_info()), sender)
-        elif message_id == MessageId.KEEPALIVE:
-            with self._lock:
-                self._clients[sender] = now
         elif message_id == MessageId.DISCONNECT:
             with self._lock:
                 self._clients.pop(sender, None)
         elif message_id == MessageId.REQUEST_MODELDEF:
-            send_datagram(self._command, encode_model_definitions(self.model_definitions(), self._version), sender)
+            send_datagram(self._command, encode_model_definitions(self.model_definitions(), self.natnet_version),
+                          sender)
         elif message_id == MessageId.REQUEST_FRAMEOFDATA:
             frame = self._frame(self._frames_sent, time.perf_counter_ns())
             if frame is not None:
@@ -210,8 +229,26 @@ class MotiveServer:
         elif message_id == MessageId.ECHOREQUEST:
             request = decode_message(packet)
             send_datagram(self._command, encode_echo_response(request.client_ticks, time.perf_counter_ns()), sender)
+        elif message_id == MessageId.REQUEST:
+            self._answer_text(payload, sender)
         else:
             send_datagram(self._command, encode_request(MessageId.UNRECOGNIZED_REQUEST), sender)
+
+    def _answer_text(self, payload: bytes, sender: tuple[str, int]) -> None:
+        with self._lock:
+            answer = answer_request(payload, rate_hz=self._rate_hz, recording=self._recording)
+            if answer.recording is not None:
+                self._recording = answer.recording
+            switched = answer.bitstream is not None and answer.bitstream != self._version
+            if switched:
+                # under the stream's lock: every unicast client hears the new version before a frame in it
+                self._version = answer.bitstream
+                info = encode_server_info(self._current_info())
+                for endpoint in self._clients:
+                    send_datagram(self._command, info, endpoint)
+        send_datagram(self._command, answer.reply, sender)
+        if switched:
+            log.info("server: %s:%d switched the stream to NatNet %d.%d", *sender, *answer.bitstream)
 
     def _frame(self, frame_number: int, exposure_ticks: int) -> bytes | None:
         try:
@@ -223,7 +260,8 @@ class MotiveServer:
             self._seen_ids.update(b.id for b in bodies)
             frame = FrameOfData(frame_number=frame_number, rigid_bodies=bodies, timestamp=frame_number / self._rate_hz,
                                 camera_mid_exposure_ticks=exposure_ticks, camera_data_received_ticks=exposure_ticks,
-                                transmit_ticks=time.perf_counter_ns())
+                                transmit_ticks=time.perf_counter_ns(),
+                                params=FRAME_IS_RECORDING if self._recording else 0)
             return encode_frame_of_data(frame, self._version)
         except Exception:
             self._pose_errors += 1
@@ -233,14 +271,14 @@ class MotiveServer:
             return None
 
     def _targets(self, now: float) -> list[tuple[str, int]]:
+        """Where the next frame goes (the caller holds the lock)."""
         if self._multicast:
             return [(self._group, self._data_port)]
-        with self._lock:
-            for endpoint, heard in list(self._clients.items()):
-                if now - heard > self._client_timeout_s:
-                    log.info("server: dropping silent unicast client %s:%d", *endpoint)
-                    del self._clients[endpoint]
-            return list(self._clients)
+        for endpoint, heard in list(self._clients.items()):
+            if now - heard > self._client_timeout_s:
+                log.info("server: dropping silent unicast client %s:%d", *endpoint)
+                del self._clients[endpoint]
+        return list(self._clients)
 
     def _stream(self) -> None:
         period = 1.0 / self._rate_hz
@@ -248,9 +286,10 @@ class MotiveServer:
         frame_number = 0
         while not self._stop.wait(max(0.0, next_due - time.monotonic())):
             now = time.monotonic()
-            targets = self._targets(now)
-            if targets:
-                packet = self._frame(frame_number, time.perf_counter_ns())
+            # encoded and sent under the lock: a Bitstream switch (and its SERVERINFO) falls between two frames
+            with self._lock:
+                targets = self._targets(now)
+                packet = self._frame(frame_number, time.perf_counter_ns()) if targets else None
                 if packet is not None:
                     for target in targets:
                         send_datagram(self._data, packet, target)
@@ -260,6 +299,3 @@ class MotiveServer:
             # Fell behind (a stalled thread): skip frames, as cameras would, instead of bursting.
             if now - next_due > period:
                 next_due = now + period
-
-
-# ----------------------------------------------------------------------------- client
