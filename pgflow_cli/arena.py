@@ -3,7 +3,7 @@
 :class:`VirtualArena` puts one :class:`~pgflow_cli.fake_tello.FakeTello` per drone on the
 scenario's loopback Tello addresses and streams their poses as mocap from a
 :class:`~pgflow_cli.natnet.MotiveServer` on its mocap address, so ``pgflow fly`` can be
-rehearsed end to end; :class:`ArenaFaults` (mocap drops, NaN poses, pushes, silent Tellos) are
+rehearsed end to end; :class:`ArenaFaults` (mocap drops, NaN poses, pushes, one-frame glitches, silent Tellos) are
 applied as each drone's take-off time passes.  A ``kind: rigid_body`` target is streamed too,
 under its id and name, moving along its ``sim:`` stand-in from the first take-off on.
 """
@@ -50,6 +50,16 @@ class Push:
 
 
 @dataclass(frozen=True)
+class Glitch:
+    """One mocap frame streams ``drone`` displaced by ``offset_m`` (ENU m) ``after_takeoff_s`` after its take-off;
+    the drone itself does not move (a garbled or mislabelled sample)."""
+
+    drone: str
+    after_takeoff_s: float
+    offset_m: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
 class ArenaFaults:
     """Faults a :class:`VirtualArena` injects, by drone name (times count from each drone's take-off)."""
 
@@ -57,14 +67,18 @@ class ArenaFaults:
     silent: frozenset[str] = frozenset()       # these Tellos never answer (powered off)
     pushes: tuple[Push, ...] = ()
     nan_poses: tuple[NanPose, ...] = ()
+    glitches: tuple[Glitch, ...] = ()
 
     def names(self) -> set[str]:
         return ({d.drone for d in self.mocap_drops} | set(self.silent) | {p.drone for p in self.pushes}
-                | {n.drone for n in self.nan_poses})
+                | {n.drone for n in self.nan_poses} | {g.drone for g in self.glitches})
 
 
 class ArenaError(ValueError):
     """A scenario or fault that a virtual arena cannot impersonate; ``str()`` is one line."""
+
+
+_DISPLACING = ("--push", "--glitch")
 
 
 def _split_at(text: str, what: str) -> tuple[str, float, str]:
@@ -73,7 +87,8 @@ def _split_at(text: str, what: str) -> tuple[str, float, str]:
     try:
         seconds = float(time_text)
     except ValueError:
-        raise ArenaError(f"{what} {text!r}: expected NAME@SECONDS{':DX,DY,DZ' if what == '--push' else ''}") from None
+        raise ArenaError(f"{what} {text!r}: expected NAME@SECONDS{':DX,DY,DZ' if what in _DISPLACING else ''}") \
+            from None
     if not name or not at or not math.isfinite(seconds) or seconds < 0:
         raise ArenaError(f"{what} {text!r}: expected NAME@SECONDS with SECONDS >= 0")
     return name, seconds, tail
@@ -95,16 +110,25 @@ def parse_nan_pose(text: str) -> NanPose:
     return NanPose(name, seconds)
 
 
-def parse_push(text: str) -> Push:
-    """``NAME@T:DX,DY,DZ`` -> :class:`Push` (metres, ENU)."""
-    name, seconds, tail = _split_at(text, "--push")
+def _parse_displacement(text: str, what: str) -> tuple[str, float, tuple[float, float, float]]:
+    name, seconds, tail = _split_at(text, what)
     try:
         offset = tuple(float(v) for v in tail.split(","))
     except ValueError:
         offset = ()
     if len(offset) != 3 or not all(math.isfinite(v) for v in offset):
-        raise ArenaError(f"--push {text!r}: expected NAME@SECONDS:DX,DY,DZ (metres)")
-    return Push(name, seconds, offset)
+        raise ArenaError(f"{what} {text!r}: expected NAME@SECONDS:DX,DY,DZ (metres)")
+    return name, seconds, offset
+
+
+def parse_push(text: str) -> Push:
+    """``NAME@T:DX,DY,DZ`` -> :class:`Push` (metres, ENU)."""
+    return Push(*_parse_displacement(text, "--push"))
+
+
+def parse_glitch(text: str) -> Glitch:
+    """``NAME@T:DX,DY,DZ`` -> :class:`Glitch` (metres, ENU)."""
+    return Glitch(*_parse_displacement(text, "--glitch"))
 
 
 def loopback_problems(scenario) -> list[str]:
@@ -186,6 +210,7 @@ class VirtualArena:
         self._dropped = np.zeros(len(self.names) + len(self.target_names), dtype=bool)   # drones, then targets
         self._nan = np.zeros(len(self.names) + len(self.target_names), dtype=bool)
         self._pushed = np.zeros(len(faults.pushes), dtype=bool)
+        self._glitched = np.zeros(len(faults.glitches), dtype=bool)
         self._log: list[tuple[float, str]] = []
         self.fakes: dict[str, FakeTello] = {}
         self.server = None
@@ -239,11 +264,19 @@ class VirtualArena:
                 if not self._nan[i] and since[i] >= fault.after_takeoff_s:
                     self._nan[i] = True
                     self._note(now, f"mocap streams {fault.drone} tracked at a NaN pose")
+            glitch = np.zeros((len(self.names) + len(self.target_names), 3))
+            for k, fault in enumerate(self.faults.glitches):
+                i = self.names.index(fault.drone)
+                if not self._glitched[k] and since[i] >= fault.after_takeoff_s:
+                    self._glitched[k] = True
+                    glitch[i] += fault.offset_m
+                    self._note(now, "mocap streams {} displaced by ({:g}, {:g}, {:g}) m for one frame".format(
+                        fault.drone, *fault.offset_m))
             dropped, nan = self._dropped.copy(), self._nan.copy()
         poses = [fake.pose() for fake in fakes]
         carried_t = 0.0 if math.isnan(carried_s) else carried_s
         poses += [(np.asarray(track.position(carried_t), dtype=float), 0.0) for track in self._target_tracks]
-        positions = np.array([p for p, _ in poses])
+        positions = np.array([p for p, _ in poses]) + glitch
         yaw = np.array([y for _, y in poses])
         quaternions = np.stack([np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2), np.cos(yaw / 2)], axis=1)
         motive_p, motive_q = enu_to_motive(positions, quaternions, self.up_axis)

@@ -115,4 +115,6 @@ def mocap_counters(stats: "ClientStats") -> dict[str, int]:
     """What the NatNet client refused or could not read (a :class:`~pgflow_cli.natnet.ClientStats`), for reports."""
     return {"frames": stats.frames_received, "decode_errors": stats.decode_errors,
             "invalid_samples": stats.invalid_samples, "foreign_packets": stats.foreign_packets,
-            "superseded_frames": stats.superseded_frames, "ignored_bodies": stats.ignored_bodies}
+            "superseded_frames": stats.superseded_frames, "ignored_bodies": stats.ignored_bodies,
+            "jump_samples": stats.jump_samples, "reacquisitions": stats.reacquisitions,
+            "stream_mismatches": stats.stream_mismatches}

@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from pgflow_cli.arena import ArenaFaults, MocapDrop, Push, VirtualArena
+from pgflow_cli.arena import ArenaFaults, Glitch, MocapDrop, Push, VirtualArena
 from pgflow_cli.cli import app
 from pgflow_cli.logs import read_events, read_log
 from pgflow_cli.loop import State
@@ -387,8 +387,11 @@ def test_drone_pushed_out_of_the_geofence_holds_then_lands(tmp_path):
     ips = addresses()
     path = short_scenario(tmp_path, ips)
     # blue flies along y = -1; 1 s after take-off it is pushed to y = -2.9: outside the
-    # geofence (|y| <= 2.7 with the 0.3 m margin) but inside the arena (|y| <= 3)
-    faults = ArenaFaults(pushes=(Push("blue", 1.0, (0.0, -1.9, 0.0)),))
+    # geofence (|y| <= 2.7 with the 0.3 m margin) but inside the arena (|y| <= 3): a real move,
+    # accepted by the mocap speed bound after 3 consistent samples; red's one-frame glitch 4 m
+    # up is dropped (flown, it would breach the geofence)
+    faults = ArenaFaults(pushes=(Push("blue", 1.0, (0.0, -1.9, 0.0)),),
+                         glitches=(Glitch("red", 1.0, (0.0, 0.0, 4.0)),))
     with VirtualArena(load_scenario(path), takeoff_s=TAKEOFF_S, faults=faults) as arena:
         flown = fly(path, tmp_path / "logs")
         assert wait_until(lambda: set(arena.modes().values()) == {"landed"}, 5.0), arena.modes()
@@ -406,6 +409,11 @@ def test_drone_pushed_out_of_the_geofence_holds_then_lands(tmp_path):
     assert blue_at[1] < -2.7 and blue_at[2] == 0.0
     red = state_codes(flight, "red")
     assert flight.goal_index[-1, 0] == 1 and red[-1] == State.LANDED
+    counts = summary(folder)["mocap_packets"]
+    # red's glitch, and 1-2 of blue's samples at the new place before the third confirmed it (2 unless the
+    # client's reader stalled past the bound's 0.1 s trust window while confirming)
+    assert 2 <= counts["jump_samples"] <= 3 and counts["reacquisitions"] == 1, counts
+    assert counts["stream_mismatches"] == 0
 
 
 # ------------------------------------------------------------- bad input

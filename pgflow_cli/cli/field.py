@@ -89,7 +89,8 @@ def fly(
     with exit_on(OSError, f"{scenario}: arena.mocap: cannot listen on {listen} "
                           f"({describe_stream(mocap.multicast, mocap.group)}): "):
         # only the bodies this flight flies by or follows: a flood of other ids costs no table and no work
-        client = NatNetClient.from_mocap(mocap, rigid_bodies=flown_bodies(plan))
+        client = NatNetClient.from_mocap(mocap, rigid_bodies=flown_bodies(plan),
+                                         max_speed_m_s=plan.fly.mocap_max_speed_m_s)
     fleet = None
     viewing = ExitStack()
     try:
@@ -196,11 +197,14 @@ def mocap(
     from pgflow_cli.mocap import mocap_counters
     from pgflow_cli.natnet import NatNetClient, describe_stream
     from pgflow_cli.scenario import Mocap
+    from pgflow_cli.scenario.models import FlyConfig
 
     settings: dict = {}
     drones: dict[int, str] = {}
+    max_speed = FlyConfig().mocap_max_speed_m_s
     if scenario is not None:
         plan = _load_scene(scenario).scenario
+        max_speed = plan.fly.mocap_max_speed_m_s
         drones = {d.rigid_body: d.name for d in plan.drones if d.rigid_body is not None}
         drones.update({t.rigid_body: f"{t.name} (target)" for t in plan.targets if t.kind == "rigid_body"})
         if plan.arena.mocap is not None:
@@ -216,7 +220,7 @@ def mocap(
     where = f"{link.server}:{link.command_port} ({describe_stream(link.multicast, link.group)})"
     listen = link.local if "local" in link.model_fields_set else f"the address routed to {link.server}"
     with exit_on(OSError, f"mocap: cannot listen on {listen} for {where}: "):
-        client = NatNetClient.from_mocap(link)
+        client = NatNetClient.from_mocap(link, max_speed_m_s=max_speed)
     screen = Console(stderr=as_json)
     live = Live(console=screen, auto_refresh=False, transient=as_json) if screen.is_terminal else None
     t0 = time.monotonic()
@@ -249,7 +253,8 @@ def mocap(
     counts = mocap_counters(stats)
     typer.echo(f"mocap: listened on {client.local_address[0]}: {counts['frames']} frames; dropped "
                f"{counts['foreign_packets']} datagrams from other hosts, {counts['decode_errors']} undecodable, "
-               f"{counts['invalid_samples']} invalid samples", err=True)
+               f"{counts['invalid_samples']} invalid samples, {counts['jump_samples']} impossible jumps "
+               f"(> {max_speed:g} m/s; {counts['reacquisitions']} re-acquired)", err=True)
     if as_json:
         typer.echo(json.dumps(rows))
     elif live is None:
@@ -276,6 +281,9 @@ def arena(
     push: Optional[list[str]] = typer.Option(
         None, "--push", metavar="NAME@T:DX,DY,DZ",
         help="displace NAME by (DX, DY, DZ) m T s after its take-off (repeatable)"),
+    glitch: Optional[list[str]] = typer.Option(
+        None, "--glitch", metavar="NAME@T:DX,DY,DZ",
+        help="one mocap frame streams NAME displaced by (DX, DY, DZ) m T s after its take-off (repeatable)"),
 ) -> None:
     """A virtual arena on loopback: a Motive-like NatNet server and one fake Tello per drone.
 
@@ -287,7 +295,8 @@ def arena(
     import threading
     import time
 
-    from pgflow_cli.arena import ArenaError, ArenaFaults, VirtualArena, parse_mocap_drop, parse_nan_pose, parse_push
+    from pgflow_cli.arena import (ArenaError, ArenaFaults, VirtualArena, parse_glitch, parse_mocap_drop, parse_nan_pose,
+                                  parse_push)
     from pgflow_cli.tello_sdk import TELLO_COMMAND_PORT
     from pgflow_cli.natnet import describe_stream
     from pgflow_cli.scenario.load import format_point
@@ -299,7 +308,8 @@ def arena(
             exit_on(OSError, f"{scenario}: cannot bind the arena's addresses (", "): is another pgflow arena running?"):
         faults = ArenaFaults(mocap_drops=tuple(parse_mocap_drop(text) for text in mocap_drop or ()),
                              silent=frozenset(silent or ()), pushes=tuple(parse_push(text) for text in push or ()),
-                             nan_poses=tuple(parse_nan_pose(text) for text in nan_pose or ()))
+                             nan_poses=tuple(parse_nan_pose(text) for text in nan_pose or ()),
+                             glitches=tuple(parse_glitch(text) for text in glitch or ()))
         virtual = VirtualArena(plan, natnet_version=NATNET_VERSIONS[natnet], rate_hz=rate, takeoff_s=takeoff_s,
                                yaw_deg=yaw, faults=faults)
     stop = threading.Event()

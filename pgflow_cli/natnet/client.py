@@ -18,10 +18,11 @@ import numpy as np
 from .decode import decode_frame_of_data, decode_header, decode_model_definitions, decode_server_info
 from .encode import encode_connect, encode_request, encoder_version
 from .frames import check_up_axis, motive_to_enu, yaw_from_quaternion
+from .jumps import JumpFilter, Verdict
 from .messages import (DEFAULT_COMMAND_PORT, DEFAULT_DATA_PORT, DEFAULT_MULTICAST_GROUP, FrameOfData, MessageId,
                        ModelDefinitions, NatNetDecodeError, NatNetVersion, ServerInfo, checked_version)
 from .udp import (DECODE_ERROR_LOG_EVERY, JOIN_TIMEOUT_S, MAX_DATAGRAM, POLL_S, describe_stream, route_local,
-                  send_datagram, udp_socket)
+                  send_datagram, stream_mismatch, udp_socket)
 
 if TYPE_CHECKING:
     from pgflow_cli.scenario.models import Mocap
@@ -80,6 +81,9 @@ class ClientStats:
     foreign_packets: int             # datagrams from any address but the configured server's, dropped unread
     superseded_frames: int           # frames that a newer frame of the same drain replaced, dropped unread
     ignored_bodies: int              # rigid-body samples of bodies not tracked (not asked for, or past MAX_BODIES)
+    jump_samples: int                # samples farther from the body's last one than max_speed_m_s allows, dropped
+    reacquisitions: int              # bodies confirmed (3 samples) where their last pose could not have reached
+    stream_mismatches: int           # SERVERINFOs announcing another stream (unicast/multicast, group, port) than ours
     last_frame_number: int | None
     last_frame_monotonic: float
     frame_rate_hz: float
@@ -108,11 +112,12 @@ class _RateWindow:
 
 
 class _BodyTrack:
-    __slots__ = ("pose", "rate")
+    __slots__ = ("pose", "rate", "jumps")
 
-    def __init__(self, pose: RigidBodyPose, window_s: float):
+    def __init__(self, pose: RigidBodyPose, window_s: float, max_speed_m_s: float | None):
         self.pose = pose
         self.rate = _RateWindow(window_s)
+        self.jumps = JumpFilter(max_speed_m_s) if max_speed_m_s is not None else None
 
 
 class NatNetClient:
@@ -132,9 +137,16 @@ class NatNetClient:
     read of a socket only the newest frame waiting is decoded (the older ones
     are counted in ``superseded_frames``), and only the
     ``rigid_bodies`` asked for are kept (all, up to :data:`MAX_BODIES`, when
-    None; the rest counted in ``ignored_bodies``).  A bad packet is counted and
-    logged; it never stops the receiver.  Starts on construction; ``close()``
-    stops it.
+    None; the rest counted in ``ignored_bodies``).  With ``max_speed_m_s`` a
+    sample the body could not have reached at that speed is dropped for that
+    body only (``jump_samples``) until a chain of consistent samples confirms
+    it (``reacquisitions``; :mod:`.jumps` argues the rule).  A SERVERINFO that
+    announces another stream than this client listens to (unicast/multicast,
+    group, data port) is warned about in one line and counted
+    (``stream_mismatches``); one that announces another NatNet version switches
+    the decoder, and a frame that does not decode asks the server for SERVERINFO
+    again.  A bad packet is counted and logged; it never stops the receiver.
+    Starts on construction; ``close()`` stops it.
     """
 
     def __init__(self, server: str, *, local: str = "0.0.0.0", multicast: bool = True,
@@ -142,10 +154,14 @@ class NatNetClient:
                  data_port: int = DEFAULT_DATA_PORT, up_axis: str = "y",
                  natnet_version: Sequence[int] | None = None, keepalive_interval_s: float = 1.0,
                  rate_window_s: float = 1.0, client_name: str = "pgflow",
-                 rigid_bodies: Collection[int] | None = None):
+                 rigid_bodies: Collection[int] | None = None, max_speed_m_s: float | None = None):
         check_up_axis(up_axis)
+        if max_speed_m_s is not None:
+            JumpFilter(max_speed_m_s)   # refuses a bound that is not a positive number, here rather than per body
+        self._max_speed_m_s = max_speed_m_s
         self._server = (server, int(command_port))
         self._multicast = bool(multicast)
+        self._group, self._data_port = group, int(data_port)
         self._up_axis = up_axis
         self._forced_version = encoder_version(natnet_version) if natnet_version is not None else None
         self._keepalive_interval_s = keepalive_interval_s
@@ -166,6 +182,11 @@ class NatNetClient:
         self._foreign_packets = 0
         self._superseded_frames = 0
         self._ignored_bodies = 0
+        self._jump_samples = 0
+        self._reacquisitions = 0
+        self._stream_mismatches = 0
+        self._warned_mismatch: str | None = None
+        self._info_wanted = False
         self._wanted = frozenset(int(b) for b in rigid_bodies) if rigid_bodies is not None else None
         self._last_frame_number: int | None = None
         self._last_frame_monotonic = math.nan
@@ -239,7 +260,8 @@ class NatNetClient:
         with self._lock:
             return ClientStats(self._frames_received, self._frames_without_version, self._decode_errors,
                                self._invalid_samples, self._foreign_packets, self._superseded_frames,
-                               self._ignored_bodies, self._last_frame_number, self._last_frame_monotonic,
+                               self._ignored_bodies, self._jump_samples, self._reacquisitions,
+                               self._stream_mismatches, self._last_frame_number, self._last_frame_monotonic,
                                self._frame_rate.rate_hz(time.monotonic()))
 
     def latest(self) -> dict[int, RigidBodyPose]:
@@ -319,7 +341,7 @@ class NatNetClient:
 
     def _send_periodic(self) -> None:
         with self._lock:
-            connected = self._server_info is not None
+            connected = self._server_info is not None and not self._info_wanted
             want_model = self._model_wanted
         if not connected:
             send_datagram(self._command, encode_connect(self._client_name), self._server)
@@ -370,6 +392,8 @@ class NatNetClient:
             with self._lock:
                 self._decode_errors += 1
                 errors = self._decode_errors
+                # another client may have switched the server's bitstream: ask which version it streams now
+                self._info_wanted |= packet[:2] == _FRAME_ID and self._forced_version is None
             if errors % DECODE_ERROR_LOG_EVERY == 1:
                 log.warning("NatNet decode error (%d so far): %s", errors, exc)
         except Exception:
@@ -389,11 +413,17 @@ class NatNetClient:
         elif message_id == MessageId.SERVERINFO:
             info = decode_server_info(payload)
             checked_version(info.version, "SERVERINFO")
+            mismatch = stream_mismatch(info, self._multicast, self._group, self._data_port)
             with self._frame_arrived:
-                first = self._server_info is None
+                previous = self._server_info
                 self._server_info = info
+                self._info_wanted = False
+                self._stream_mismatches += mismatch is not None
                 self._frame_arrived.notify_all()
-            if first:
+            if mismatch is not None and mismatch != self._warned_mismatch:   # one line per distinct difference
+                self._warned_mismatch = mismatch
+                log.warning("NatNet server %s announces %s", self._server[0], mismatch)
+            if previous is None or previous.version != info.version:
                 log.info("NatNet server %s %s streams NatNet %s", info.app_name,
                          ".".join(map(str, info.app_version)), ".".join(map(str, info.natnet_version)))
                 send_datagram(self._command, encode_request(MessageId.REQUEST_MODELDEF), self._server)
@@ -441,24 +471,25 @@ class NatNetClient:
                 self._model_wanted = True
             for index, body in enumerate(bodies):
                 track = self._tracks.get(body.id)
+                if track is None:
+                    track = self._tracks[body.id] = _BodyTrack(
+                        RigidBodyPose(body.id, self._names.get(body.id, ""), np.full(3, np.nan), np.full(4, np.nan),
+                                      math.nan, body.mean_error, False, frame.frame_number, 0, math.nan, 0.0),
+                        self._rate_window_s, self._max_speed_m_s)
                 valid = body.tracking_valid and bool(finite[index])
                 if body.tracking_valid and not valid:
                     self._invalid_samples += 1
+                if valid and track.jumps is not None:
+                    verdict = track.jumps.check(positions[index], now)
+                    self._jump_samples += verdict is Verdict.JUMP
+                    self._reacquisitions += verdict is Verdict.REACQUIRED
+                    if verdict in (Verdict.JUMP, Verdict.UNCONFIRMED):
+                        continue   # not a measurement: the pose stays where it was and ages
                 if valid:
-                    frames = track.pose.frames + 1 if track is not None else 1
-                    pose = RigidBodyPose(body.id, self._names.get(body.id, ""), positions[index], quaternions[index],
-                                         float(yaws[index]), body.mean_error, True, frame.frame_number, frames,
-                                         now, 0.0)
-                elif track is not None:
-                    pose = replace(track.pose, tracking_valid=False)
-                else:
-                    pose = RigidBodyPose(body.id, self._names.get(body.id, ""), np.full(3, np.nan),
-                                         np.full(4, np.nan), math.nan, body.mean_error, False, frame.frame_number,
-                                         0, math.nan, 0.0)
-                if track is None:
-                    track = self._tracks[body.id] = _BodyTrack(pose, self._rate_window_s)
-                else:
-                    track.pose = pose
-                if valid:
+                    track.pose = RigidBodyPose(body.id, self._names.get(body.id, ""), positions[index],
+                                               quaternions[index], float(yaws[index]), body.mean_error, True,
+                                               frame.frame_number, track.pose.frames + 1, now, 0.0)
                     track.rate.add(now)
+                else:
+                    track.pose = replace(track.pose, tracking_valid=False)
             self._frame_arrived.notify_all()

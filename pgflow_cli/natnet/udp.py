@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import logging
 import socket
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from .messages import ServerInfo
 
 log = logging.getLogger(__name__)
 
@@ -55,3 +59,18 @@ def describe_stream(multicast: bool, group: str, data_port: int | None = None) -
     if not multicast:
         return "unicast"
     return f"multicast {group}:{data_port}" if data_port is not None else f"multicast {group}"
+
+
+def stream_mismatch(info: ServerInfo, multicast: bool, group: str, data_port: int) -> str | None:
+    """How the stream a SERVERINFO announces differs from the one a client listens for, in one phrase;
+    None when it does not, or when the server did not say (NatNet before 3.0 sends no connection info)."""
+    if info.multicast is None:
+        return None
+    ours = describe_stream(multicast, group, data_port)
+    if info.multicast != multicast:
+        theirs = describe_stream(info.multicast, info.multicast_group or "?", info.data_port)
+    elif multicast and (info.multicast_group, info.data_port) != (group, data_port):
+        theirs = describe_stream(True, info.multicast_group or "?", info.data_port)
+    else:
+        return None
+    return f"{theirs}, but this client listens for {ours} (arena.mocap): frames may never arrive"

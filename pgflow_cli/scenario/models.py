@@ -377,6 +377,7 @@ class FlyConfig(_Model):
     duration_s: Number = Field(120.0, gt=0, le=3600, description="longest flight (pgflow fly --duration overrides it); then all land, s")
     mocap_hold_age_s: PositiveFloat = Field(0.2, description="a drone whose mocap pose is older than this holds (rc 0), s")
     mocap_land_age_s: PositiveFloat = Field(1.0, description="... and older than this lands, s (more than mocap_hold_age_s)")
+    mocap_max_speed_m_s: PositiveFloat = Field(10.0, le=1000, description="a mocap sample farther from the drone's last one than this speed allows is dropped until 3 consistent samples confirm it (a Tello tops out near 8 m/s), m/s")
     lost_landing_s: PositiveFloat = Field(5.0, description="a drone sent to land without mocap counts as down this long after, s")
     geofence_margin_m: Number = Field(0.3, ge=0, description="the geofence is the arena bounds shrunk by this on every side, m")
     building_margin_m: Number = Field(0.0, ge=0, description="closer than radius + this to a building breaches the geofence, m")
