@@ -1,4 +1,4 @@
-"""NatNet conformance (issue 13, item 10) and the mocap speed bound (item 2), over real UDP on 127.0.0.171-174.
+"""NatNet conformance (issue 13, item 10) and the mocap speed bound (item 2), over real UDP on 127.0.0.96-99.
 
 A raw socket plays the clients that talk to Motive in text (OptiTrack's sample client switches the bitstream
 with "Bitstream,4.1"); a raw socket also plays a Motive that announces another stream than ours.
@@ -20,7 +20,7 @@ from pgflow_cli.natnet.commands import INVALID_ARGUMENT, INVALID_OPERATION, enco
 from pgflow_cli.natnet.jumps import JumpFilter, Verdict
 from pgflow_cli.natnet.udp import stream_mismatch
 
-SERVER, CLIENT, SAMPLE, MOTIVE = "127.0.0.171", "127.0.0.172", "127.0.0.173", "127.0.0.174"
+SERVER, CLIENT, SAMPLE, MOTIVE = "127.0.0.96", "127.0.0.97", "127.0.0.98", "127.0.0.99"
 POSITION = (0.5, 1.0, -2.0)      # Motive frame, m
 
 
