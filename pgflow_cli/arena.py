@@ -68,6 +68,8 @@ class ArenaFaults:
     pushes: tuple[Push, ...] = ()
     nan_poses: tuple[NanPose, ...] = ()
     glitches: tuple[Glitch, ...] = ()
+    tello_loss: float = 0.0                    # each fake Tello loses this fraction of datagrams, each way
+    seed: int = 0                              # seeds the losses (each fake its own generators)
 
     def names(self) -> set[str]:
         return ({d.drone for d in self.mocap_drops} | set(self.silent) | {p.drone for p in self.pushes}
@@ -218,7 +220,8 @@ class VirtualArena:
             for drone in scenario.drones:
                 self.fakes[drone.name] = FakeTello(
                     drone.tello.ip, (drone.start[0], drone.start[1], floor), yaw_deg, params=params,
-                    faults=FakeTelloFaults(silent=drone.name in faults.silent),
+                    faults=FakeTelloFaults(silent=drone.name in faults.silent, loss=faults.tello_loss,
+                                           seed=1000 * faults.seed + len(self.fakes)),
                     dynamics=TelloDynamics.from_sim_config(scenario.sim))
             mocap = scenario.arena.mocap
             self.server = MotiveServer.from_mocap(mocap, self._poses,

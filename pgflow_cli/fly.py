@@ -96,6 +96,7 @@ class TelloCommands:
         yaw = np.nan_to_num(sample.yaw_rad)
         up = ~self.fleet.grounded
         self.fleet.send_velocity(commands, yaw, measured)
+        self.fleet.confirm_landings()          # a `land` lost on the way is sent again
         now = time.monotonic()
         self.rc_sent += up
         self._rc_span[0] = np.where(up & np.isnan(self._rc_span[0]), now, self._rc_span[0])
@@ -420,6 +421,7 @@ def _summary(recorder: SummaryRecorder, mocap: MocapPoses, sink: TelloCommands, 
         "mocap_rate_hz_min": dict(zip(sink.names, [number(r) for r in rate_min])),
         "mocap_packets": mocap_counters(mocap.client.stats()),
         "takeoff_s": number(takeoff_s) if takeoff_s is not None else None,
+        "tello_sends": sink.fleet.sends() if sink.fleet is not None else None,
         "wall_s": number(wall_s),
         "events": kinds,
         "batteries_pct": dict(pre.batteries) if pre is not None else None,

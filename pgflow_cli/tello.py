@@ -15,8 +15,8 @@ shapes this module:
 - ``Tello.__del__`` removes ``drones[ip]``, even when a newer ``Tello`` for the
   same address created that entry.
 
-So this module uses djitellopy for its sockets, its reply receiver and its
-state parser, and does the request/reply exchange itself: each blocking command
+So this module uses djitellopy for its sockets (fitted to the fleet by
+:mod:`pgflow_cli.tello_link`), its reply receiver and its state parser, and does the request/reply exchange itself: each blocking command
 is sent with ``send_command_without_return`` and its reply awaited on the
 drone's reply queue with our own float timeout and try count, per drone in
 parallel threads, so a silent drone costs at most ``tries * timeout`` and is
@@ -28,9 +28,8 @@ The rc sticks are computed by :mod:`pgflow_cli.rc`.
 
 from __future__ import annotations
 
-import ipaddress
 import logging
-import socket
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -41,10 +40,13 @@ from djitellopy import tello as djitello
 
 from pgflow_cli.rc import RC_LIMIT, enu_velocity_to_rc
 from pgflow_cli.scenario.models import Drone, Scenario, TelloLink
+from pgflow_cli.tello_link import FleetTello, LinkConflict, install_link, is_loopback
 
 log = logging.getLogger(__name__)
 
 TELLO_VIDEO_PORT = 11111       # Tello SDK default video port, restated in the `port` command
+CLIMB_CM = 10.0                # state height above which a drone has left the floor
+LANDED_CM = 15.0               # state height below which a landing drone is down
 
 
 # ------------------------------------------------------------------------ errors
@@ -97,90 +99,18 @@ class _BadReply(Exception):
 class FleetTiming:
     """Bounds of the blocking exchanges (per-drone reply timeouts come from ``TelloLink``)."""
 
-    tries: int = 3                   # command / read tries per blocking call
+    # At 20 % loss each way a try fails 1 - 0.8^2 = 36 % of the time: 3 tries fail 4.7 %, 6 tries 0.2 %.
+    tries: int = 6                   # command / read tries per blocking call (each is idempotent)
     takeoff_timeout_s: float = 10.0  # a Tello answers `takeoff` only once it hovers, seconds later
-    takeoff_tries: int = 1           # a flying Tello answers a repeated takeoff with an error
+    takeoff_tries: int = 3           # resent only while the state stream shows the drone still on the floor
+    takeoff_climb_s: float = 3.0     # no climb this long after `takeoff`: it was lost, send it again
+    airborne_cm: float = 40.0        # state height above which a drone is up (a Tello hovers at ~80 cm)
+    land_resend_s: float = 0.5       # a landing drone not coming down this long after `land` gets it again
+    land_tries: int = 6              # `land` sends at most, per landing
     state_timeout_s: float = 1.0     # wait for the first state packet after `command`
     poll_s: float = 0.002            # how often a waiting thread looks at its reply queue
     join_margin_s: float = 0.5       # extra wait for a worker beyond its own bound
     emergency_repeats: int = 3       # `emergency` is sent this many times (no reply is awaited)
-
-
-# ------------------------------------------------------------- process-wide sockets
-
-@dataclass(frozen=True)
-class _LoopbackSockets:
-    client: socket.socket
-    state: socket.socket
-
-
-# djitellopy's sockets are process-wide, so which ones we installed is too.
-_install_lock = threading.Lock()
-_loopback: list[_LoopbackSockets] = []
-
-
-def _is_loopback(ip: str) -> bool:
-    return ipaddress.IPv4Address(ip).is_loopback
-
-
-def _state_receiver(sock: socket.socket) -> None:
-    """Parse Tello state packets into djitellopy's per-drone dict (our loopback state socket)."""
-    while True:
-        try:
-            data, (ip, _port) = sock.recvfrom(2048)
-        except OSError:
-            return
-        entry = djitello.drones.get(ip)
-        if entry is not None:
-            entry["state"] = djitello.Tello.parse_state(data.decode("ascii", errors="replace"))
-
-
-def _install_link(loopback: bool) -> int | None:
-    """Make djitellopy's process-wide sockets fit this fleet; returns the loopback state port.
-
-    Loopback trick (tests and `pgflow arena`): fake Tellos listen on 127.0.0.x:8889, so
-    djitellopy's bind to 0.0.0.0:8889 would clash with them.  Before the first ``Tello``
-    exists we set djitellopy's module globals ourselves: ``client_socket`` = a socket bound
-    to 127.0.0.1:<ephemeral> and ``threads_initialized`` = True, then start djitellopy's own
-    reply receiver on it and our state receiver on a second 127.0.0.1:<ephemeral> socket,
-    whose port each drone is told with the SDK's ``port <state> <video>`` command.  No
-    fixed port, no root.  Real (non-loopback) fleets keep djitellopy's stock sockets.
-    """
-    with _install_lock:
-        if _loopback:
-            if not loopback:
-                raise TelloError("this process already drives loopback (fake) Tellos; "
-                                 "real Tellos need a fresh process")
-            return _loopback[0].state.getsockname()[1]
-        if djitello.threads_initialized:
-            if loopback:
-                raise TelloError("djitellopy already bound its stock sockets in this process; "
-                                 "loopback Tellos need a fresh process")
-            return None
-        if not loopback:
-            return None
-        client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        client.bind(("127.0.0.1", 0))
-        state = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        state.bind(("127.0.0.1", 0))
-        djitello.client_socket = client
-        djitello.threads_initialized = True
-        threading.Thread(target=djitello.Tello.udp_response_receiver, name="tello-replies", daemon=True).start()
-        threading.Thread(target=_state_receiver, args=(state,), name="tello-state", daemon=True).start()
-        _loopback.append(_LoopbackSockets(client, state))
-        log.info("loopback Tello link: replies on %s, state on %s", client.getsockname(), state.getsockname())
-        return state.getsockname()[1]
-
-
-class _FleetTello(djitello.Tello):
-    """A djitellopy ``Tello`` whose lifetime the fleet manages.
-
-    djitellopy's finaliser would land a drone it thinks is flying with blocking retries and
-    delete ``drones[ip]`` even if a newer object owns it; the fleet removes its own entry.
-    """
-
-    def __del__(self) -> None:
-        pass
 
 
 # --------------------------------------------------------------------------- fleet
@@ -189,7 +119,7 @@ class _FleetTello(djitello.Tello):
 class _Member:
     name: str
     link: TelloLink
-    tello: _FleetTello
+    tello: FleetTello
     udp: dict            # djitellopy's drones[ip] entry: {'responses': [...], 'state': {...}}
 
 
@@ -213,7 +143,7 @@ class TelloFleet:
         duplicated = sorted({ip for ip in ips if ips.count(ip) > 1})
         if duplicated:
             raise ValueError(f"several drones share the Tello address {', '.join(duplicated)}")
-        loopback = [_is_loopback(ip) for ip in ips]
+        loopback = [is_loopback(ip) for ip in ips]
         if any(loopback) and not all(loopback):
             raise ValueError("Tello addresses mix loopback (127.x) and real addresses: "
                              + ", ".join(f"{d.name}={d.tello.ip}" for d in drones))
@@ -221,14 +151,17 @@ class TelloFleet:
         self.loopback = all(loopback)
         # djitellopy logs every rc datagram at INFO through its own stderr handler.
         logging.getLogger("djitellopy").setLevel(logging.WARNING)
-        self._state_port = _install_link(self.loopback)
+        try:
+            self._state_port = install_link(self.loopback)
+        except LinkConflict as exc:
+            raise TelloError(str(exc)) from exc
         taken = [ip for ip in ips if ip in djitello.drones]
         if taken:
             raise ValueError(f"Tello address already linked in this process: {', '.join(taken)}")
         members = []
         try:
             for drone in drones:
-                tello = _FleetTello(host=drone.tello.ip)
+                tello = FleetTello(host=drone.tello.ip)
                 members.append(_Member(drone.name, drone.tello, tello, djitello.drones[drone.tello.ip]))
         except OSError as exc:
             for m in members:
@@ -236,6 +169,12 @@ class TelloFleet:
             raise TelloError(f"cannot open djitellopy's Tello sockets (0.0.0.0:8889/8890): {exc}") from exc
         self._members: tuple[_Member, ...] = tuple(members)
         self._grounded = np.zeros(len(members), dtype=bool)
+        # landings sent (not emergencies): when `land` was last sent, how often, from what state height
+        self._landing = np.zeros(len(members), dtype=bool)
+        self._land_sent_at = np.full(len(members), -math.inf)
+        self._land_sends = np.zeros(len(members), dtype=int)
+        self._land_height = np.full(len(members), math.inf)
+        self._sends = {m.name: {"takeoff": 0, "land": 0} for m in members}    # a lossy link shows as resends
         # rc must never follow a land or emergency sent from another thread (a Ctrl-C handler)
         self._send_lock = threading.Lock()
         self._rc_per_mps = np.array([m.link.rc_per_mps for m in members])
@@ -266,6 +205,10 @@ class TelloFleet:
     def grounded(self) -> np.ndarray:
         """(N,) bool: the drone was sent land or emergency; rc is no longer sent to it."""
         return self._grounded.copy()
+
+    def sends(self) -> dict[str, dict[str, int]]:
+        """How often ``takeoff`` and ``land`` were sent to each drone (more than once: resent on a lossy link)."""
+        return {name: dict(counts) for name, counts in self._sends.items()}
 
     def state(self, name: str) -> dict:
         """Latest state packet of a drone, parsed by djitellopy (empty before the first)."""
@@ -310,12 +253,41 @@ class TelloFleet:
         return self._on_all("battery?", one, self._command_bound_s())
 
     def takeoff(self) -> None:
-        """Take off every drone at once; returns when all hover (each replied ``ok``)."""
+        """Take off every drone at once; returns when all hover.
+
+        A drone hovers when it replies ``ok`` or when its state stream shows it up and still (the
+        ``ok`` may be lost).  ``takeoff`` is sent again only while the state shows the drone on the
+        floor ``takeoff_climb_s`` after the last send (the command was lost): a Tello in the air
+        answers a second ``takeoff`` with ``error``, which then means "up already".
+        """
+        timing = self.timing
+
         def one(m: _Member) -> None:
-            self._expect_ok(m, "takeoff", self.timing.takeoff_timeout_s, self.timing.takeoff_tries)
+            for attempt in range(timing.takeoff_tries):
+                m.udp["responses"].clear()
+                self._send(m, "takeoff")
+                self._sends[m.name]["takeoff"] += 1
+                sent = time.monotonic()
+                while time.monotonic() < sent + timing.takeoff_timeout_s:
+                    reply = self._pop_reply(m)
+                    if reply is not None and (reply.lower() == "ok" or self._up(m)):
+                        return
+                    if reply is not None:
+                        raise _BadReply(f"replied {reply!r}")
+                    if self._up(m, still=True):
+                        return
+                    if time.monotonic() - sent > timing.takeoff_climb_s and not self._up(m, climbing=True):
+                        log.info("%s (%s): still on the floor %.1f s after takeoff (try %d of %d)",
+                                 m.name, m.link.ip, timing.takeoff_climb_s, attempt + 1, timing.takeoff_tries)
+                        break
+                    time.sleep(timing.poll_s)
+                else:
+                    break         # climbing but never settled or answered: a second takeoff would not help
+            raise _NoReply(f"{_NO_REPLY} from {m.link.ip}: not up after {timing.takeoff_tries} takeoff sends")
 
         self._grounded[:] = False
-        self._on_all("takeoff", one, self.timing.takeoff_timeout_s * self.timing.takeoff_tries)
+        self._landing[:] = False
+        self._on_all("takeoff", one, timing.takeoff_timeout_s * timing.takeoff_tries)
 
     # ---------------------------------------------------------- non-blocking calls
 
@@ -352,11 +324,14 @@ class TelloFleet:
         returns the names that did not answer in that time (all of them when ``wait_s`` is 0).
         """
         chosen = self._select(names)
+        now = time.monotonic()
         with self._send_lock:
             for i in chosen:
                 self._members[i].udp["responses"].clear()
                 self._grounded[i] = True
-                self._send(self._members[i], "land")
+                if not self._landing[i]:
+                    self._landing[i], self._land_sends[i] = True, 0
+                self._send_land(i, now)
         pending = set(chosen)
         deadline = time.monotonic() + wait_s
         while pending and time.monotonic() < deadline:
@@ -364,9 +339,34 @@ class TelloFleet:
             time.sleep(self.timing.poll_s)
         return tuple(self._members[i].name for i in sorted(pending))
 
+    def confirm_landings(self) -> tuple[str, ...]:
+        """Send ``land`` again to each landing drone whose state shows it not coming down (a lost ``land``).
+
+        Called every tick; a drone is sent ``land`` again ``land_resend_s`` after the last send if its
+        state height has not dropped 5 cm since then, at most ``land_tries`` sends in all (a Tello
+        already landing answers ``error`` and lands on).  Returns the names sent ``land`` now.
+        """
+        now = time.monotonic()
+        again = []
+        with self._send_lock:
+            for i in np.flatnonzero(self._landing & (self._land_sends < self.timing.land_tries)):
+                if now - self._land_sent_at[i] < self.timing.land_resend_s:
+                    continue
+                height = self._height_cm(self._members[i])
+                if height is not None and (height < LANDED_CM or height < self._land_height[i] - 5.0):
+                    self._land_height[i] = height                       # coming down: compare with here next
+                    self._land_sent_at[i] = now
+                    continue
+                self._send_land(i, now)
+                again.append(self._members[i].name)
+        if again:
+            log.info("land sent again to %s: not coming down", ", ".join(again))
+        return tuple(again)
+
     def emergency_all(self) -> None:
         """Stop every motor now (``emergency``, sent ``emergency_repeats`` times, no reply awaited)."""
         with self._send_lock:
+            self._landing[:] = False
             self._grounded[:] = True
             for _ in range(self.timing.emergency_repeats):
                 for m in self._members:
@@ -402,6 +402,32 @@ class TelloFleet:
         if unknown:
             raise KeyError(f"no drone named {', '.join(sorted(unknown))} in the fleet")
         return [i for i, m in enumerate(self._members) if m.name in wanted]
+
+    def _send_land(self, i: int, now: float) -> None:
+        """``land`` to member ``i`` (send lock held), noting when and from what height."""
+        height = self._height_cm(self._members[i])
+        self._land_sent_at[i], self._land_sends[i] = now, self._land_sends[i] + 1
+        self._land_height[i] = math.inf if height is None else height
+        self._sends[self._members[i].name]["land"] += 1
+        self._send(self._members[i], "land")
+
+    @staticmethod
+    def _height_cm(m: _Member) -> float | None:
+        """The drone's height above its take-off point by its latest state packet, cm (None before any)."""
+        value = m.udp["state"].get("h")
+        return float(value) if isinstance(value, (int, float)) and math.isfinite(value) else None
+
+    def _up(self, m: _Member, *, still: bool = False, climbing: bool = False) -> bool:
+        """By the state stream: up (``airborne_cm`` or higher), and also ``still`` (no vertical speed), or only
+        ``climbing`` (off the floor by CLIMB_CM)."""
+        height = self._height_cm(m)
+        if height is None:
+            return False
+        if climbing:
+            return height >= CLIMB_CM
+        speed = m.udp["state"].get("vgz")
+        return height >= self.timing.airborne_cm and (not still or (isinstance(speed, (int, float))
+                                                                    and abs(speed) <= 1))
 
     def _send(self, m: _Member, command: str) -> None:
         try:

@@ -284,6 +284,9 @@ def arena(
     glitch: Optional[list[str]] = typer.Option(
         None, "--glitch", metavar="NAME@T:DX,DY,DZ",
         help="one mocap frame streams NAME displaced by (DX, DY, DZ) m T s after its take-off (repeatable)"),
+    tello_loss: float = typer.Option(0.0, "--tello-loss", metavar="P", min=0.0, max=0.9,
+                                     help="every fake Tello loses this fraction of datagrams, each way (lossy "
+                                          "Wi-Fi)"),
 ) -> None:
     """A virtual arena on loopback: a Motive-like NatNet server and one fake Tello per drone.
 
@@ -309,7 +312,7 @@ def arena(
         faults = ArenaFaults(mocap_drops=tuple(parse_mocap_drop(text) for text in mocap_drop or ()),
                              silent=frozenset(silent or ()), pushes=tuple(parse_push(text) for text in push or ()),
                              nan_poses=tuple(parse_nan_pose(text) for text in nan_pose or ()),
-                             glitches=tuple(parse_glitch(text) for text in glitch or ()))
+                             glitches=tuple(parse_glitch(text) for text in glitch or ()), tello_loss=tello_loss)
         virtual = VirtualArena(plan, natnet_version=NATNET_VERSIONS[natnet], rate_hz=rate, takeoff_s=takeoff_s,
                                yaw_deg=yaw, faults=faults)
     stop = threading.Event()
