@@ -4,7 +4,10 @@
 per tick (vectorised over drones) under the rules of a :class:`MissionConfig`.
 Moving targets are pure functions of time (:class:`WaypointPath`) or seeded
 walks stepped at the loop period (:class:`RandomWalk`), so the same scenario
-always gives the same target motion in ``sim`` and in ``fly``.
+always gives the same target motion in ``sim`` and in ``fly`` (where a
+carried target is read from the mocap instead, :class:`pgflow_cli.mocap.MocapTarget`).
+:class:`TargetGuard` holds the followers of a target that is outside the
+geofence or inside a building's grown body, in ``sim`` and ``fly`` alike.
 All positions are ENU metres, velocities m/s, times s.
 """
 
@@ -17,11 +20,12 @@ from typing import TYPE_CHECKING, Callable, Mapping, Protocol, Sequence
 
 import numpy as np
 
-from pgflow_cli.loop import Event, State
+from pgflow_cli.geometry.clearance import inside_box
+from pgflow_cli.loop import Action, Event, SafetyResponse, State, TickView
 from pgflow_cli.scenario.models import RandomWalkMotion, Scenario, WaypointMotion, motion
 
 if TYPE_CHECKING:
-    from pgflow_cli.geometry import ClearanceFn
+    from pgflow_cli.geometry import ClearanceFn, NearClearance
 
 log = logging.getLogger(__name__)
 
@@ -198,6 +202,81 @@ class Missions:
         if not len(self._followers):
             return over
         return over | (self.is_follower & (self.states == _HOVERING))
+
+
+# ------------------------------------------------------------- the target guard
+
+class TargetGuard:
+    """Followers never chase a target out of the geofence or into a building: they hold where they are.
+
+    A safety monitor of the shared loop (sim and fly).  A target is *out of
+    reach* where it is outside ``box`` (2, 3) (fly's geofence), not finite, or
+    closer than ``standoff_m`` to a building (inside the grown body guidance
+    steers around; ``clearance`` exact below ``standoff_m``, None: no buildings).
+    While its target is out of reach an airborne follower holds (zero velocity,
+    at the last point it reached while the target was clear) and resumes
+    once the target is back.  Events, given to the target's airborne followers
+    and naming the target: ``target_blocked`` (they hold) and ``target_clear``.
+    The target's position is the followers' goal at this tick (``view.goals``:
+    the position the missions follow).
+
+    names : N drones;  follow : N target names or None;  standoff_m : m.
+    """
+
+    def __init__(self, names: Sequence[str], follow: Sequence[str | None], box: np.ndarray,
+                 clearance: "NearClearance | None", standoff_m: float):
+        self.names = tuple(names)
+        self.targets = tuple(sorted({f for f in follow if f is not None}))
+        self.followers = np.array([[f == target for f in follow] for target in self.targets],
+                                  dtype=bool).reshape(len(self.targets), len(self.names))   # (T, N)
+        self._first = self.followers.argmax(axis=1)            # (T,) a follower whose goal is the target
+        self.box = np.asarray(box, dtype=float).reshape(2, 3)
+        self.clearance = clearance
+        self.standoff_m = float(standoff_m)
+        self._blocked = np.zeros(len(self.targets), dtype=bool)
+        self._idle = SafetyResponse(np.zeros(len(self.names), dtype=np.int8))
+
+    def out_of_reach(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(outside (T,) bool, clearance (T,) m) of target positions ``points`` (T, 3).
+
+        The clearance is exact below ``standoff_m`` and inf for a target outside (or far from every building).
+        """
+        outside = ~inside_box(points, self.box)
+        gaps = np.full(len(points), math.inf)
+        if self.clearance is not None:
+            # the cheap bound first: on most ticks every target is far from every building
+            near = ~outside & ~(self.clearance.lower_bound(points) >= self.standoff_m)
+            if np.count_nonzero(near):
+                gaps[near] = self.clearance(points[near])
+        return outside, gaps
+
+    def check(self, view: TickView) -> SafetyResponse:
+        if not len(self.targets):
+            return self._idle
+        points = np.asarray(view.goals, dtype=float)[self._first]
+        outside, gaps = self.out_of_reach(points)
+        blocked = outside | (gaps < self.standoff_m)
+        if not np.count_nonzero(blocked) and not np.count_nonzero(self._blocked):
+            return self._idle
+        states = np.asarray(view.states)
+        crew = self.followers & (states != _LANDING) & (states != _LANDED)      # (T, N)
+        events: list[Event] = []
+        for j in np.flatnonzero(blocked & ~self._blocked):
+            where = "outside the geofence" if outside[j] else (
+                f"inside a building's grown body ({gaps[j]:.2f} m from a building, standoff {self.standoff_m:g} m)")
+            events.append(Event(view.t, view.tick, "target_blocked", self._crew(crew[j]),
+                                "target {} at ({:.2f}, {:.2f}, {:.2f}) m is {}: its followers hold"
+                                .format(self.targets[j], *points[j], where)))
+        for j in np.flatnonzero(self._blocked & ~blocked):
+            events.append(Event(view.t, view.tick, "target_clear", self._crew(crew[j]),
+                                "target {} clear again at ({:.2f}, {:.2f}, {:.2f}) m: its followers follow it"
+                                .format(self.targets[j], *points[j])))
+        self._blocked = blocked
+        hold = (blocked[:, None] & crew).any(axis=0)
+        return SafetyResponse(np.where(hold, Action.HOLD, Action.NONE).astype(np.int8), tuple(events))
+
+    def _crew(self, mask: np.ndarray) -> tuple[str, ...]:
+        return tuple(self.names[i] for i in np.flatnonzero(mask))
 
 
 # ---------------------------------------------------------------------- targets

@@ -20,7 +20,9 @@ import numpy as np
 
 from pgflow_cli.contacts import ContactMonitor
 from pgflow_cli.loop import Clock, CommandSink, FlightRecorder, GuidanceLaw, Loop, PoseSource, SafetyMonitor
-from pgflow_cli.missions import MissionConfig, Missions, TargetTrack, targets_from_scenario
+from pgflow_cli.missions import MissionConfig, Missions, TargetGuard, TargetTrack, targets_from_scenario
+from pgflow_cli.safety import geofence_box
+from pgflow_cli.scenario.models import standoff
 
 if TYPE_CHECKING:
     from pgflow_cli.geometry import ClearanceFn, NearClearance
@@ -48,10 +50,14 @@ def clearance_reach_m(scenario: "Scenario", margin_m: float = 0.0) -> float:
     """How far from the buildings the per-tick clearance must be exact, m.
 
     Contact checks ask "closer than the radius (plus ``margin_m``, a flight
-    monitor's own margin)?" and a walking target "closer than its margin?":
+    monitor's own margin)?", a walking target "closer than its margin?" and
+    the target guard "is a followed target inside the grown bodies?":
     exact within the largest of these is all they need.
     """
-    return max(max(d.radius for d in scenario.drones) + margin_m, scenario.sim.target_margin_m)
+    reach = max(max(d.radius for d in scenario.drones) + margin_m, scenario.sim.target_margin_m)
+    if any(d.follow is not None for d in scenario.drones):
+        reach = max(reach, standoff(scenario))
+    return reach
 
 
 def prepare(scenario: "Scenario", meshes: Sequence | None = None, guidance: GuidanceLaw | None = None,
@@ -121,11 +127,12 @@ def scenario_loop(setup: RunSetup, *, source: PoseSource, sink: CommandSink, mon
                   on_tick: Callable[[float], None] | None = None) -> Loop:
     """The loop of ``setup``'s scenario: the one wiring ``sim`` and ``fly`` both run.
 
-    The scenario's :class:`~pgflow_cli.missions.Missions` (``lost`` as there)
-    and its :class:`~pgflow_cli.contacts.ContactMonitor` (collisions,
-    geofence breaches) are built here; the contact monitor runs first,
-    ``monitors`` (fly's mocap watchdog, geofence response, Ctrl-C ...) after
-    it.  The contact monitor skips the ticks that ``setup.clearance``'s cheap
+    The scenario's :class:`~pgflow_cli.missions.Missions` (``lost`` as there),
+    its :class:`~pgflow_cli.contacts.ContactMonitor` (collisions, geofence
+    breaches) and its :class:`~pgflow_cli.missions.TargetGuard` (followers hold
+    while their target is outside fly's geofence or inside a grown body) are
+    built here; the contact monitor and the guard run first, ``monitors``
+    (fly's mocap watchdogs, geofence response, Ctrl-C ...) after them.  The contact monitor skips the ticks that ``setup.clearance``'s cheap
     lower bound shows are far from every building, and asks ``clearance``
     (default ``setup.clearance``; the same values through a memo that fly's
     monitors share) on the others.
@@ -139,5 +146,8 @@ def scenario_loop(setup: RunSetup, *, source: PoseSource, sink: CommandSink, mon
     contact = ContactMonitor(names, np.array([d.radius for d in scenario.drones]),
                              np.array(scenario.arena.bounds, dtype=float), near if clearance is None else clearance,
                              near.lower_bound if near is not None else None)
+    follow = [d.follow for d in scenario.drones]
+    guard = TargetGuard(names, follow, geofence_box(np.array(scenario.arena.bounds), scenario.fly.geofence_margin_m),
+                        near, standoff(scenario))
     return Loop(names, source, sink, setup.guidance, missions, scenario.guidance.rate_hz,
-                monitors=(contact, *monitors), recorder=recorder, clock=clock, on_tick=on_tick)
+                monitors=(contact, guard, *monitors), recorder=recorder, clock=clock, on_tick=on_tick)

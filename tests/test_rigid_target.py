@@ -81,10 +81,10 @@ def test_sim_follows_the_stand_in_and_logs_it_like_any_target(tmp_path):
     replayed = CliRunner().invoke(app, ["replay", str(folder), "--plot", str(tmp_path / "again.png")])
     assert replayed.exit_code == 0, replayed.output
     assert (tmp_path / "again.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    _check_mcap(tmp_path, folder, len(flight.t))
+    check_mcap(tmp_path, folder, len(flight.t))
 
 
-def _check_mcap(tmp_path, folder, rows):
+def check_mcap(tmp_path, folder, rows):
     """The carried target is in the MCAP export like any followed target (when the viz extra is installed)."""
     try:
         import foxglove  # noqa: F401
@@ -107,6 +107,83 @@ def test_check_lists_it_and_fly_refuses_it_until_it_reads_the_mocap(tmp_path):
     refusals = check_plan(load_scenario(path))
     assert [r.reason for r in refusals] == [
         "target wand: kind rigid_body is sim-only for now (fly cannot read it from the mocap yet)"]
+
+
+# ------------------------------------------------------------------ followers never chase it into a wall
+WALK = """\
+name: walked
+arena: {bounds: [[-3, -3, 0], [3, 3, 2.5]]}
+guidance: {panel_size: 0.4, rate_hz: 20}
+buildings:
+  - {name: block, shape: box, size: [0.8, 0.8, 1.5], center: [0, 0, 0]}
+drones:
+  - {name: blue, start: [-2.5, -1, 1], follow: wand, rigid_body: 1}
+targets:
+  - {name: wand, kind: rigid_body, rigid_body: 7, sim: {kind: waypoints, points: [[-2, 0, 1], [2, 0, 1]], speed: 0.3}}
+"""
+
+
+def test_sim_holds_the_follower_while_its_stand_in_walks_through_a_building(tmp_path):
+    from pgflow_cli.geometry import clearance, scene_meshes
+    from pgflow_cli.loop import State
+    from pgflow_cli.logs import read_events
+
+    path = _write(tmp_path, WALK)
+    out = tmp_path / "logs"
+    result = CliRunner().invoke(app, ["sim", str(path), "--out", str(out), "--duration", "20"])
+    assert result.exit_code == 0, result.output
+    (folder,) = out.glob("*")
+    flight = read_log(folder)
+    events = [e for e in read_events(folder) if e.kind.startswith("target_")]
+    assert [(e.kind, e.drones) for e in events] == [("target_blocked", ("blue",)), ("target_clear", ("blue",))]
+    # the box spans |x| <= 0.4; grown by the standoff (radius 0.15 + margin 0.1) the target is blocked on
+    # |x| < 0.65: at 0.3 m/s from x = -2 that is t in (4.5, 8.83) s, the first and last ticks of 20 Hz outside it
+    assert events[0].t == 4.55 and events[1].t == 8.85
+    assert "target wand at (-0.64, 0.00, 1.00) m is inside a building's grown body" in events[0].detail
+    blue = flight.states[:, 0]
+    held = np.flatnonzero(blue == State.HOLDING)
+    np.testing.assert_array_equal(held, np.arange(91, 177))        # every blocked tick, and no other
+    assert np.all(blue[177:] != State.HOLDING) and blue[-1] == State.HOVERING   # resumed; done at the stopped target
+    # logged like any target: the goal column is the stand-in, inside the block or not
+    stand_in = WaypointPath(np.array([[-2, 0, 1], [2, 0, 1]]), 0.3, False)
+    np.testing.assert_allclose(flight.goals[:, 0], [stand_in.position(t) for t in flight.t], atol=1e-9)
+    # it holds where it was when the target was last clear (coasting on the 0.25 s velocity lag): no chase
+    drift = np.linalg.norm(flight.positions[held, 0] - flight.positions[held[0] - 1, 0], axis=1)
+    assert drift.max() < 0.15, drift.max()
+    gaps = clearance(flight.positions[:, 0], [m.mesh for m in scene_meshes(load_scenario(path))])
+    assert gaps.min() > 0.15, gaps.min()                          # more than its radius: no collision
+    assert np.linalg.norm(flight.positions[-1, 0] - flight.goals[-1, 0]) <= 1.0
+
+
+def _view(goals, states, t=0.0, tick=0):
+    from pgflow_cli.loop import TickView
+
+    goals = np.asarray(goals, dtype=float)
+    return TickView(tick, t, ("a", "b", "c"), goals, goals * 0, np.zeros(3), np.asarray(states, dtype=np.int8), goals)
+
+
+def test_the_target_guard_holds_the_followers_of_a_target_outside_the_geofence_only():
+    from pgflow_cli.loop import Action, State
+    from pgflow_cli.missions import TargetGuard
+    from pgflow_cli.safety import geofence_box
+
+    box = geofence_box(np.array([[-3, -3, 0], [3, 3, 2.5]]), 0.3)
+    guard = TargetGuard(("a", "b", "c"), ("wand", "wand", None), box, None, 0.25)
+    up = [State.FOLLOWING, State.FOLLOWING, State.FLYING]
+    inside = guard.check(_view([[2.69, 0, 1], [2.69, 0, 1], [2.9, 0, 1]], up))
+    assert inside.actions.tolist() == [0, 0, 0] and inside.events == ()      # c is no follower: not asked
+    out = guard.check(_view([[2.71, 0, 1], [2.71, 0, 1], [0, 0, 1]], [State.FOLLOWING, State.LANDING, State.FLYING],
+                            t=1.0, tick=40))
+    assert out.actions.tolist() == [Action.HOLD, 0, 0]                       # b is landing: left alone
+    (event,) = out.events
+    assert (event.kind, event.drones, event.t) == ("target_blocked", ("a",), 1.0)
+    assert event.detail == "target wand at (2.71, 0.00, 1.00) m is outside the geofence: its followers hold"
+    assert guard.check(_view([[2.71, 0, 1]] * 3, up)).events == ()            # said once
+    nan = guard.check(_view([[np.nan, 0, 1]] * 3, up))
+    assert nan.actions.tolist() == [Action.HOLD, Action.HOLD, 0] and nan.events == ()   # never seen: out of reach
+    back = guard.check(_view([[0, 0, 1]] * 3, up, t=2.0, tick=80))
+    assert back.actions.tolist() == [0, 0, 0]
+    assert [(e.kind, e.drones) for e in back.events] == [("target_clear", ("a", "b"))]
 
 
 # ------------------------------------------------------------------ pgflow arena streams the stand-in
