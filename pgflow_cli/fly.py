@@ -7,7 +7,10 @@ only the two edges differ, and fly adds its own safety monitors:
 * :class:`~pgflow_cli.mocap.MocapPoses` (the pose source) reads the latest ENU pose of every
   drone's rigid body from a :class:`~pgflow_cli.natnet.NatNetClient`; the age
   of a pose is the time since its datagram arrived, its velocity the finite
-  difference of successive distinct samples;
+  difference of successive distinct samples; a followed ``kind: rigid_body``
+  target is read in the same call and followed where the mocap sees it
+  (:class:`~pgflow_cli.mocap.MocapTarget`), its followers held, then landed,
+  when its pose goes stale (:class:`~pgflow_cli.safety.TargetWatchdog`);
 * :class:`TelloCommands` (the command sink) sends every drone that is not
   landing one rc packet per tick through a :class:`~pgflow_cli.tello.TelloFleet`
   (ENU velocity rotated with the mocap yaw), and ``land`` once to a drone that
@@ -32,7 +35,7 @@ import math
 import threading
 import time
 from contextlib import nullcontext
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 
@@ -41,11 +44,12 @@ import numpy as np
 from pgflow_cli.deadman import DeadMan
 from pgflow_cli.loop import Event, GuidanceLaw, LoopResult, State, TickRecord, WallClock
 from pgflow_cli.missions import MissionConfig
-from pgflow_cli.mocap import MocapPoses, MocapSample, mocap_counters, sample_bodies
+from pgflow_cli.mocap import MocapPoses, MocapSample, MocapTarget, mocap_counters, sample_bodies, split_sample
 from pgflow_cli.natnet import describe_stream
 from pgflow_cli.run import open_log, prepare, scenario_loop, viewed
 from pgflow_cli.safety import (EmergencyStop, FlightInterrupts, Geofence, LandSwitch, MocapWatchdog, PreflightRefused,
-                               ProximityAlarm, Refusal, TickClearance, check_batteries, check_mocap)
+                               ProximityAlarm, Refusal, TargetWatchdog, TickClearance, check_batteries, check_mocap)
+from pgflow_cli.scenario.models import RigidBodyTarget
 from pgflow_cli.tello_sdk import TELLO_COMMAND_PORT
 
 if TYPE_CHECKING:
@@ -144,6 +148,7 @@ class Preflight:
     server: "ServerInfo"
     batteries: Mapping[str, int]         # %, per drone
     connect_s: Mapping[str, float]       # Tello connect time, s, per drone
+    targets: MocapSample | None = None   # the carried targets that drones follow (carried_targets' order)
 
 
 def preflight(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet") -> Preflight:
@@ -152,7 +157,9 @@ def preflight(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet")
     Waits up to ``fly.mocap_timeout_s`` for the NatNet server and its first
     frame, listens ``fly.preflight_mocap_s``, checks every rigid body
     (:func:`~pgflow_cli.safety.check_mocap`), then connects every Tello and
-    reads its battery (:func:`~pgflow_cli.safety.check_batteries`).
+    reads its battery (:func:`~pgflow_cli.safety.check_batteries`).  A followed
+    carried target's rigid body is checked as a drone's is (no start), its
+    refusals named ``target NAME``.
     """
     from pgflow_cli.tello import TelloCommandError
 
@@ -169,13 +176,19 @@ def preflight(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet")
         raise PreflightRefused([Refusal(None, f"mocap: {info.app_name} at {where} answered but sent no frames "
                                               f"within {cfg.mocap_timeout_s:g} s")])
     time.sleep(cfg.preflight_mocap_s)
-    sample = sample_bodies(client.latest(), bodies, time.monotonic())
+    carried = carried_targets(scenario)
+    everyone = sample_bodies(client.latest(), bodies + tuple(carried.values()), time.monotonic())
+    sample, targets = split_sample(everyone, len(bodies))
     frame_rate = client.stats().frame_rate_hz
+    limits = dict(start_tolerance_m=cfg.start_tolerance_m, min_rate_hz=cfg.min_mocap_rate_hz,
+                  max_age_s=cfg.mocap_hold_age_s)
     refusals = check_mocap(names, bodies, np.array([d.start for d in scenario.drones], dtype=float),
                            seen=sample.seen, tracked=sample.tracked, positions=sample.positions,
-                           rates_hz=sample.rates_hz, ages_s=sample.ages_s,
-                           start_tolerance_m=cfg.start_tolerance_m, min_rate_hz=cfg.min_mocap_rate_hz,
-                           max_age_s=cfg.mocap_hold_age_s)
+                           rates_hz=sample.rates_hz, ages_s=sample.ages_s, **limits)
+    # a carried target is tracked like a drone, or its followers would chase a stale or absent pose
+    refusals += check_mocap([f"target {name}" for name in carried], tuple(carried.values()), None,
+                            seen=targets.seen, tracked=targets.tracked, positions=targets.positions,
+                            rates_hz=targets.rates_hz, ages_s=targets.ages_s, **limits)
     batteries: dict[str, int] = {}
     connect_s: dict[str, float] = {}
     try:
@@ -188,7 +201,14 @@ def preflight(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet")
                                     [d.tello.battery_floor_pct for d in scenario.drones])
     if refusals:
         raise PreflightRefused(refusals)
-    return Preflight(names, bodies, sample, frame_rate, info, batteries, connect_s)
+    return Preflight(names, bodies, sample, frame_rate, info, batteries, connect_s, targets)
+
+
+def carried_targets(scenario: "Scenario") -> dict[str, int]:
+    """The scenario's carried targets (``kind: rigid_body``) that drones follow: name -> Motive rigid-body id."""
+    followed = {d.follow for d in scenario.drones}
+    return {t.name: int(t.rigid_body) for t in scenario.targets
+            if isinstance(t, RigidBodyTarget) and t.name in followed}
 
 
 # ------------------------------------------------------------------ the flight
@@ -313,11 +333,17 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
     # one clearance call per tick, shared by every monitor that asks for it
     clearance = TickClearance(setup.clearance) if setup.clearance is not None else None
 
-    mocap = MocapPoses(client, [d.rigid_body for d in scenario.drones])
+    carried = carried_targets(scenario)
+    mocap = MocapPoses(client, [d.rigid_body for d in scenario.drones], target_bodies=tuple(carried.values()))
+    # the missions follow a carried target where the mocap sees it, not its sim stand-in
+    setup = replace(setup, targets={**setup.targets, **{name: MocapTarget(mocap, j) for j, name in enumerate(carried)}})
     sink = TelloCommands(fleet, names, mocap, cfg.mocap_hold_age_s, dry_run=dry_run)
     switch = LandSwitch(names, deadline_s=duration_s)
+    followers = np.array([[d.follow == name for d in scenario.drones] for name in carried], dtype=bool)
     monitors = (
         MocapWatchdog(names, cfg.mocap_hold_age_s, cfg.mocap_land_age_s),
+        TargetWatchdog(names, tuple(carried), followers.reshape(len(carried), len(names)), mocap.target_ages,
+                       cfg.mocap_hold_age_s, cfg.mocap_land_age_s),
         Geofence(names, radii, bounds, cfg.geofence_margin_m, clearance, cfg.building_margin_m, cfg.breach_hold_s),
         ProximityAlarm(names, radii, cfg.separation_alarm_m, cfg.clearance_alarm_m, clearance),
         switch,

@@ -2,15 +2,18 @@
 
 :func:`sample_bodies` gathers a client's latest poses of N rigid bodies into
 a :class:`MocapSample`; :class:`MocapPoses` is the loop's pose source for
-``fly`` (positions, finite-difference velocities, ages); :func:`mocap_counters`
-says what the client refused.  All positions ENU metres, times s.
+``fly`` (positions, finite-difference velocities, ages), which reads the
+carried targets' rigid bodies (``kind: rigid_body``) in the same call, and
+:class:`MocapTarget` is such a target for the missions' follow;
+:func:`mocap_counters` says what the client refused.  All positions ENU
+metres, times s.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 
 import numpy as np
@@ -67,26 +70,43 @@ class MocapPoses:
     drone is the difference of its two latest distinct samples over their
     receive times (zero until it has two); a stale drone keeps its last
     position and velocity while its age grows.
+    target_bodies : T rigid-body ids of carried targets (no drones: no velocity,
+    no commands), read from the same ``latest()`` as the drones at every
+    :meth:`poses`; ``targets_last`` is their :class:`MocapSample` (None before
+    the first read).
     """
 
     def __init__(self, client: "NatNetClient", rigid_bodies: Sequence[int],
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, target_bodies: Sequence[int] = ()):
         self.client = client
         self.rigid_bodies = tuple(int(b) for b in rigid_bodies)
+        self.target_bodies = tuple(int(b) for b in target_bodies)
         self.clock = clock
         n = len(self.rigid_bodies)
         self.velocities = np.zeros((n, 3))
         self.last: MocapSample | None = None
+        self.targets_last: MocapSample | None = None
         self._rate_sum = np.zeros(n)
         self._rate_min = np.full(n, math.inf)
         self._reads = 0
 
     def sample(self) -> MocapSample:
-        """The current mocap view (no velocity update)."""
+        """The current mocap view of the drones (no velocity update)."""
         return sample_bodies(self.client.latest(), self.rigid_bodies, self.clock())
 
+    def target_ages(self) -> np.ndarray:
+        """(T,) s, the age of each target's pose at the loop's latest read (inf before the first)."""
+        if self.targets_last is None:
+            return np.full(len(self.target_bodies), math.inf)
+        return self.targets_last.ages_s.copy()
+
     def poses(self, t: float) -> Poses:
-        sample = self.sample()
+        if not self.target_bodies:
+            sample = self.sample()
+        else:
+            # one read of the client for drones and targets: the missions follow the pose of this same instant
+            everyone = sample_bodies(self.client.latest(), self.rigid_bodies + self.target_bodies, self.clock())
+            sample, self.targets_last = split_sample(everyone, len(self.rigid_bodies))
         if self.last is not None:
             dt = sample.received - self.last.received
             moved = np.isfinite(dt) & (dt > 0)
@@ -109,6 +129,35 @@ class MocapPoses:
             zeros = np.zeros(len(self.rigid_bodies))
             return zeros, zeros
         return self._rate_sum / self._reads, self._rate_min.copy()
+
+
+def split_sample(sample: MocapSample, n: int) -> tuple[MocapSample, MocapSample]:
+    """A sample of N + T bodies as (the first ``n``, the rest)."""
+    values = [getattr(sample, f.name) for f in fields(MocapSample)]
+    return MocapSample(*(v[:n] for v in values)), MocapSample(*(v[n:] for v in values))
+
+
+class MocapTarget:
+    """A carried target (``kind: rigid_body``) as the missions follow it: where the mocap last saw it.
+
+    ``poses`` is the flight's :class:`MocapPoses` and ``index`` the target's
+    place in its ``target_bodies``.  The position is that of the loop's
+    latest read (the same instant as the drones'), kept while the body is
+    stale (fly's watchdog holds the followers meanwhile); NaN until it was
+    ever tracked.  A carried target never finishes.
+    """
+
+    def __init__(self, poses: MocapPoses, index: int):
+        self.poses, self.index = poses, int(index)
+
+    def position(self, t: float) -> np.ndarray:
+        last = self.poses.targets_last
+        if last is None:
+            return np.full(3, math.nan)
+        return last.positions[self.index].copy()
+
+    def finished(self, t: float) -> bool:
+        return False
 
 
 def mocap_counters(stats: "ClientStats") -> dict[str, int]:

@@ -43,7 +43,7 @@ class DroneReport:
     min_clearance_m: float          # to the nearest building surface (inf without buildings)
     collisions: int                 # drone, building and ground contacts begun
     breaches: int                   # geofence breaches begun
-    target_distance_m: float | None  # follower: distance to its target at the end
+    target_distance_m: float | None  # follower: distance to its target at the end (before it began to land)
 
 
 @dataclass(frozen=True)
@@ -96,7 +96,10 @@ def flight_report(flight: FlightLog, meshes: Sequence) -> FlightReport:
         else:
             reached = 0
             done = states == State.HOVERING
-            distance = float(np.linalg.norm(p[-1, i] - flight.goals[-1, i]))
+            # at the end of its follow: before it began to land (fly lands every drone when its time is over)
+            up = np.flatnonzero((states != State.LANDING) & (states != State.LANDED))
+            last = int(up[-1]) if len(up) else ticks - 1
+            distance = float(np.linalg.norm(p[last, i] - flight.goals[last, i]))
             finished = distance <= setup.mission.follow_radius_m
         finish = float(flight.t[np.argmax(done)]) if done.any() else None
         j = int(np.argmin(closest[i])) if n > 1 else None

@@ -16,6 +16,8 @@ condition begins or ends, never every tick):
 
 * :class:`MocapWatchdog` -- a pose older than ``hold_age_s`` holds the drone
   (zero velocity, rc 0), older than ``land_age_s`` lands it;
+* :class:`TargetWatchdog` -- the same staging for a carried target's pose,
+  applied to the drones that follow it;
 * :class:`Geofence` -- outside the arena walls and ceiling shrunk by a margin,
   or closer than its radius plus a margin to a building: hold, and land if
   still out after ``hold_s``;
@@ -119,9 +121,7 @@ def check_plan(scenario) -> list[Refusal]:
             if not inside_box(np.array(point), box):
                 refusals.append(Refusal(drone.name, f"{what} {format_point(point)} is outside {fence}"))
     for target in scenario.targets:
-        if isinstance(target, RigidBodyTarget):     # fly does not read targets from the mocap yet
-            refusals.append(Refusal(None, f"target {target.name}: kind rigid_body is sim-only for now "
-                                          f"(fly cannot read it from the mocap yet)"))
+        if isinstance(target, RigidBodyTarget):     # where it is, fly reads from the mocap (pre-flight checks it)
             continue
         points = target.points if isinstance(target, WaypointTarget) else (target.start,)
         for point in points:
@@ -130,20 +130,20 @@ def check_plan(scenario) -> list[Refusal]:
     return refusals
 
 
-def check_mocap(names: Sequence[str], rigid_bodies: Sequence[int], starts: np.ndarray, *,
+def check_mocap(names: Sequence[str], rigid_bodies: Sequence[int], starts: np.ndarray | None, *,
                 seen: np.ndarray, tracked: np.ndarray, positions: np.ndarray, rates_hz: np.ndarray,
                 ages_s: np.ndarray, start_tolerance_m: float, min_rate_hz: float,
                 max_age_s: float) -> list[Refusal]:
-    """Pre-flight verdict on N drones' rigid bodies.
+    """Pre-flight verdict on N rigid bodies (drones, or carried targets named ``target NAME``).
 
-    starts, positions : (N, 3) m (positions ENU, NaN where never tracked);
-    seen, tracked : (N,) bool (in the stream at all; tracked in its latest frame);
-    rates_hz : (N,) valid samples per second; ages_s : (N,) age of the latest valid sample.
-    A drone passes with a tracked body, ``age <= max_age_s``, ``rate >= min_rate_hz`` and a
+    starts, positions : (N, 3) m (positions ENU, NaN where never tracked; ``starts`` None: no start to
+    be near, a carried target); seen, tracked : (N,) bool (in the stream at all; tracked in its latest
+    frame); rates_hz : (N,) valid samples per second; ages_s : (N,) age of the latest valid sample.
+    A body passes when tracked, ``age <= max_age_s``, ``rate >= min_rate_hz`` and (with ``starts``) a
     horizontal distance to its start ``<= start_tolerance_m``.
     """
-    starts = np.asarray(starts, dtype=float).reshape(-1, 3)
     positions = np.asarray(positions, dtype=float).reshape(-1, 3)
+    starts = positions if starts is None else np.asarray(starts, dtype=float).reshape(-1, 3)
     offset = np.linalg.norm(positions[:, :2] - starts[:, :2], axis=1)
     refusals: list[Refusal] = []
     for i, (name, body) in enumerate(zip(names, rigid_bodies)):
@@ -157,7 +157,7 @@ def check_mocap(names: Sequence[str], rigid_bodies: Sequence[int], starts: np.nd
         elif not rates_hz[i] >= min_rate_hz:
             refusals.append(Refusal(name, f"rigid body {body} streams at {rates_hz[i]:.0f} Hz, "
                                           f"below fly.min_mocap_rate_hz = {min_rate_hz:g} Hz"))
-        elif not offset[i] <= start_tolerance_m:
+        elif not offset[i] <= start_tolerance_m:     # (a NaN offset is caught as untracked above)
             refusals.append(Refusal(name, f"is at {format_point(np.round(positions[i], 2))} m, {offset[i]:.2f} m "
                                           f"(horizontally) from its start {format_point(starts[i])}: place it within "
                                           f"fly.start_tolerance_m = {start_tolerance_m:g} m"))
@@ -182,6 +182,12 @@ def _actions(land: np.ndarray, hold: np.ndarray) -> np.ndarray:
     return np.where(land, Action.LAND, np.where(hold, Action.HOLD, Action.NONE)).astype(np.int8)
 
 
+def stale_stages(ages_s: np.ndarray, watched: np.ndarray, hold_age_s: float,
+                 land_age_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(stale, lost) (N,) bool: ``watched`` poses older than ``hold_age_s``, and than ``land_age_s`` (NaN: older)."""
+    return watched & ~(ages_s <= hold_age_s), watched & ~(ages_s <= land_age_s)
+
+
 class MocapWatchdog:
     """Staged response to stale mocap: pose older than ``hold_age_s`` -> HOLD, older than ``land_age_s`` -> LAND.
 
@@ -201,8 +207,7 @@ class MocapWatchdog:
     def check(self, view: TickView) -> SafetyResponse:
         ages = np.asarray(view.ages, dtype=float)
         airborne = _airborne(view.states)
-        stale = airborne & ~(ages <= self.hold_age_s)
-        lost = airborne & ~(ages <= self.land_age_s)
+        stale, lost = stale_stages(ages, airborne, self.hold_age_s, self.land_age_s)
         events: list[Event] = []
         for i in np.flatnonzero(stale & ~lost & ~self._stale):
             events.append(Event(view.t, view.tick, "mocap_stale", (self.names[i],),
@@ -215,6 +220,47 @@ class MocapWatchdog:
                                 f"pose {ages[i]:.3f} s old: resuming"))
         self._stale = stale
         return SafetyResponse(_actions(lost, stale), tuple(events))
+
+
+class TargetWatchdog:
+    """Stale mocap of a carried target: its followers hold past ``hold_age_s``, land past ``land_age_s``.
+
+    ``targets`` T names; ``followers`` (T, N) bool, drone i follows target j;
+    ``ages`` () -> (T,) s, the age of each target's pose at this tick (the
+    flight's :meth:`~pgflow_cli.mocap.MocapPoses.target_ages`).  Staged as
+    :class:`MocapWatchdog` is; events, naming the target and given to its
+    airborne followers: ``target_stale`` (they hold), ``target_recovered`` (a
+    fresh pose before the land age: they follow again), ``target_lost`` (they land).
+    """
+
+    def __init__(self, names: Sequence[str], targets: Sequence[str], followers: np.ndarray,
+                 ages: Callable[[], np.ndarray], hold_age_s: float, land_age_s: float):
+        self.names, self.targets = tuple(names), tuple(targets)
+        self.followers = np.asarray(followers, dtype=bool).reshape(len(self.targets), len(self.names))
+        self.ages = ages
+        self.hold_age_s, self.land_age_s = float(hold_age_s), float(land_age_s)
+        self._stale = np.zeros(len(self.targets), dtype=bool)
+
+    def check(self, view: TickView) -> SafetyResponse:
+        ages = np.asarray(self.ages(), dtype=float)
+        airborne = _airborne(view.states)
+        crew = self.followers & airborne                              # (T, N) the followers still up
+        stale, lost = stale_stages(ages, crew.any(axis=1), self.hold_age_s, self.land_age_s)
+        events: list[Event] = []
+
+        def tell(j: int, kind: str, what: str) -> None:
+            events.append(Event(view.t, view.tick, kind, tuple(self.names[i] for i in np.flatnonzero(crew[j])),
+                                f"target {self.targets[j]}: pose {ages[j]:.3f} s old {what}"))
+
+        for j in np.flatnonzero(stale & ~lost & ~self._stale):
+            tell(j, "target_stale", f"(> {self.hold_age_s:g} s): its followers hold")
+        for j in np.flatnonzero(lost):
+            tell(j, "target_lost", f"(> {self.land_age_s:g} s): its followers land")
+        for j in np.flatnonzero(self._stale & ~stale & crew.any(axis=1)):
+            tell(j, "target_recovered", "again: its followers follow it")
+        self._stale = stale
+        return SafetyResponse(_actions((lost[:, None] & crew).any(axis=0), (stale[:, None] & crew).any(axis=0)),
+                              tuple(events))
 
 
 class Geofence:

@@ -99,14 +99,15 @@ def check_mcap(tmp_path, folder, rows):
     assert counts["/targets/wand/pose"] == counts["/drones/blue/pose"] == rows
 
 
-def test_check_lists_it_and_fly_refuses_it_until_it_reads_the_mocap(tmp_path):
+def test_check_lists_it_and_the_plan_leaves_it_to_the_mocap_pre_flight(tmp_path):
     path = _write(tmp_path)
     listed = CliRunner().invoke(app, ["check", str(path)])
     assert listed.exit_code == 0, listed.output
     assert "rigid_body 7 (sim: waypoints)" in listed.output
-    refusals = check_plan(load_scenario(path))
-    assert [r.reason for r in refusals] == [
-        "target wand: kind rigid_body is sim-only for now (fly cannot read it from the mocap yet)"]
+    assert check_plan(load_scenario(path)) == []          # where it is, pre-flight reads from the mocap
+    # a stand-in outside the geofence is no refusal either: fly never flies the stand-in
+    outside = SCENARIO.replace("[[-1.5, -2, 1], [0.5, -2, 1.2]]", "[[-1.5, -2, 1], [0.5, -2.9, 1.2]]")
+    assert check_plan(load_scenario(_write(tmp_path, outside))) == []
 
 
 # ------------------------------------------------------------------ followers never chase it into a wall
@@ -184,6 +185,32 @@ def test_the_target_guard_holds_the_followers_of_a_target_outside_the_geofence_o
     back = guard.check(_view([[0, 0, 1]] * 3, up, t=2.0, tick=80))
     assert back.actions.tolist() == [0, 0, 0]
     assert [(e.kind, e.drones) for e in back.events] == [("target_clear", ("a", "b"))]
+
+
+def test_the_target_watchdog_holds_then_lands_its_followers_and_resumes_on_a_fresh_pose():
+    from pgflow_cli.loop import Action, State
+    from pgflow_cli.safety import TargetWatchdog
+
+    ages = [np.array([0.05])]
+    followers = np.array([[True, False, True]])
+    dog = TargetWatchdog(("a", "b", "c"), ("wand",), followers, lambda: ages[0], 0.2, 1.0)
+    up = [State.FOLLOWING, State.FLYING, State.FOLLOWING]
+    assert dog.check(_view(np.zeros((3, 3)), up)).actions.tolist() == [0, 0, 0]
+    ages[0] = np.array([0.2])                                                # at the threshold: nothing yet
+    assert dog.check(_view(np.zeros((3, 3)), up)).actions.tolist() == [0, 0, 0]
+    ages[0] = np.array([0.25])
+    stale = dog.check(_view(np.zeros((3, 3)), up, t=1.0))
+    assert stale.actions.tolist() == [Action.HOLD, 0, Action.HOLD]
+    assert [(e.kind, e.drones, e.detail) for e in stale.events] == [
+        ("target_stale", ("a", "c"), "target wand: pose 0.250 s old (> 0.2 s): its followers hold")]
+    ages[0] = np.array([0.01])
+    fresh = dog.check(_view(np.zeros((3, 3)), up))
+    assert fresh.actions.tolist() == [0, 0, 0] and [e.kind for e in fresh.events] == ["target_recovered"]
+    ages[0] = np.array([np.inf])                                             # gone at once: straight to land
+    lost = dog.check(_view(np.zeros((3, 3)), [State.FOLLOWING, State.FLYING, State.LANDED]))
+    assert lost.actions.tolist() == [Action.LAND, 0, 0]
+    assert [(e.kind, e.drones) for e in lost.events] == [("target_lost", ("a",))]
+    assert dog.check(_view(np.zeros((3, 3)), [State.LANDING, State.FLYING, State.LANDED])).events == ()
 
 
 # ------------------------------------------------------------------ pgflow arena streams the stand-in
