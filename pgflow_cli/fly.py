@@ -398,7 +398,8 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
                 raise
             finally:
                 if interrupts.count < 2 and not sink.emergency_sent:
-                    sink.land(~loop.missions.terminal())
+                    # a follower done at a stopped target ends its mission hovering: it is landed here too
+                    sink.land(loop.missions.states != State.LANDED)
                 interrupts.join()
     wall_s = time.monotonic() - wall0
     summary = _summary(recorder, mocap, sink, scenario.guidance.rate_hz, takeoff_s, wall_s, outcome,

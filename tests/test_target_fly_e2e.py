@@ -29,12 +29,15 @@ def addresses() -> dict[str, str]:
 
 
 def carried_scenario(tmp_path: Path, ips: dict[str, str], *, duration_s: float, wand_body: int = 7,
-                     name: str = "carried.yaml") -> Path:
+                     name: str = "carried.yaml", wand: str | None = None) -> Path:
     """Blue follows a wand carried east along y = 0 at 0.3 m/s, straight through a 0.8 m block at the origin.
 
     Grown by the standoff (radius 0.15 + margin 0.1 m) the block spans |x| < 0.65: the wand is in it
-    from 4.5 s to 8.8 s after the first take-off, and stops at x = 1.5 after 11.7 s.
+    from 4.5 s to 8.8 s after the first take-off, and stops at x = 1.5 after 11.7 s.  ``wand`` replaces
+    the target's entry.
     """
+    wand = wand or (f"{{name: wand, kind: rigid_body, rigid_body: {wand_body}, "
+                    "sim: {kind: waypoints, points: [[-1.85, 0, 1], [1.5, 0, 1]], speed: 0.3}}")
     path = tmp_path / name
     path.write_text(f"""
 name: carried
@@ -49,10 +52,17 @@ buildings:
 drones:
   - {{name: blue, start: [-2, -1, 1], follow: wand, rigid_body: 1, tello: {{ip: {ips['blue']}, command_timeout_s: 0.3}}}}
 targets:
-  - {{name: wand, kind: rigid_body, rigid_body: {wand_body},
-     sim: {{kind: waypoints, points: [[-1.85, 0, 1], [1.5, 0, 1]], speed: 0.3}}}}
+  - {wand}
 """)
     return path
+
+
+def fly_in_arena(path: Path, tmp_path: Path, faults: ArenaFaults = ArenaFaults()):
+    """`pgflow fly PATH --yes` against a virtual arena of it; (the finished process, what blue's Tello heard)."""
+    with VirtualArena(load_scenario(path), takeoff_s=TAKEOFF_S, faults=faults) as arena:
+        flown = fly(path, tmp_path / "logs")
+        assert wait_until(lambda: set(arena.modes().values()) == {"landed"}, 5.0), arena.modes()
+        return flown, arena.fakes["blue"].received()
 
 
 def target_events(folder: Path) -> list:
@@ -64,10 +74,7 @@ def test_fly_follows_the_carried_target_from_the_mocap_and_holds_while_it_is_in_
 
     ips = addresses()
     path = carried_scenario(tmp_path, ips, duration_s=15)
-    with VirtualArena(load_scenario(path), takeoff_s=TAKEOFF_S) as arena:
-        flown = fly(path, tmp_path / "logs")
-        assert wait_until(lambda: set(arena.modes().values()) == {"landed"}, 5.0), arena.modes()
-        received = arena.fakes["blue"].received()
+    flown, received = fly_in_arena(path, tmp_path)
     assert flown.returncode == 0, flown.stdout + flown.stderr
     folder = only_log(tmp_path / "logs")
     flight = read_log(folder)
@@ -107,10 +114,7 @@ def test_mocap_loss_of_the_target_holds_then_lands_its_follower(tmp_path):
     ips = addresses()
     path = carried_scenario(tmp_path, ips, duration_s=20)
     faults = ArenaFaults(mocap_drops=(MocapDrop("wand", 2.0),))    # before the wand reaches the block
-    with VirtualArena(load_scenario(path), takeoff_s=TAKEOFF_S, faults=faults) as arena:
-        flown = fly(path, tmp_path / "logs")
-        assert wait_until(lambda: set(arena.modes().values()) == {"landed"}, 5.0), arena.modes()
-        received = arena.fakes["blue"].received()
+    flown, received = fly_in_arena(path, tmp_path, faults)
     folder = only_log(tmp_path / "logs")
     flight = read_log(folder)
     events = target_events(folder)
@@ -145,3 +149,16 @@ def test_preflight_refuses_an_untracked_target_in_one_line_naming_it(tmp_path):
         f"{flown_path}: pre-flight refused: target wand: rigid body 8 is not in the mocap stream")
     assert "Traceback" not in flown.stderr and "takeoff" not in received
     assert list((tmp_path / "logs").iterdir()) == []
+
+
+def test_a_follower_done_at_a_stopped_target_is_landed_when_the_flight_ends(tmp_path):
+    """Its mission ends hovering (follow_done), which ends the loop: fly lands it, never leaves it up."""
+    ips = addresses()
+    path = carried_scenario(tmp_path, ips, duration_s=30,
+                            wand="{name: wand, kind: waypoints, points: [[-2, -0.5, 1], [-1.5, -0.5, 1]], speed: 0.3}")
+    flown, received = fly_in_arena(path, tmp_path)
+    assert flown.returncode == 0, flown.stdout + flown.stderr
+    folder = only_log(tmp_path / "logs")
+    kinds = [e.kind for e in read_events(folder)]
+    assert "follow_done" in kinds and "land_all" not in kinds       # done long before its 30 s
+    assert read_log(folder).states[-1, 0] == State.HOVERING and received["land"] == 1
