@@ -383,6 +383,8 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
                 if takeoff_error is None:
                     result = loop.run(duration_s + cfg.lost_landing_s)
                     outcome = result.reason
+                    if outcome in ("done", "duration") and "target_lost" in recorder.kinds():
+                        outcome = "target lost: its followers were landed"   # safe, but the mission was cut short
                 else:
                     outcome = f"take-off failed: {takeoff_error}"
             except EmergencyStop as exc:

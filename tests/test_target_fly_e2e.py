@@ -13,8 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from pgflow_cli.arena import ArenaFaults, MocapDrop, VirtualArena
-from pgflow_cli.logs import read_events, read_log
+from pgflow_cli.logs import read_events, read_log, read_meshes
 from pgflow_cli.loop import State
+from pgflow_cli.report import flight_report
 from pgflow_cli.scenario import load_scenario
 from test_fly_e2e import TAKEOFF_S, fly, only_log, replay_exit, summary, wait_until
 from test_rigid_target import check_mcap
@@ -131,10 +132,14 @@ def test_mocap_loss_of_the_target_holds_then_lands_its_follower(tmp_path):
     assert np.all(flight.commands[holding, 0] == 0.0)
     assert blue[-1] == State.LANDED and received["land"] == 1
     assert np.all(flight.goals[holding[0]:, 0] == flight.goals[holding[0], 0])   # the last pose it had, kept
-    assert summary(folder)["outcome"] == "done"          # its mission ended on the ground, long before 20 s
+    # down safely long before 20 s, but the mission was cut short: a failed flight
+    assert summary(folder)["outcome"] == "target lost: its followers were landed"
+    assert flown.returncode == 1 and "flight stopped: target lost" in flown.stdout
+    assert "flight OK" not in flown.stdout
     assert flight.t[-1] < 6.0
-    # the report judges a follower by its distance to the target when it began to land: it had caught the wand
-    assert flown.returncode == 0 and "flight OK" in flown.stdout, flown.stdout + flown.stderr
+    # the report still judges the follower by its distance to the target when it began to land (it had caught
+    # the wand); the flight's own verdict is the one printed
+    assert flight_report(flight, read_meshes(folder)).drones[0].finished
 
 
 def test_preflight_refuses_an_untracked_target_in_one_line_naming_it(tmp_path):

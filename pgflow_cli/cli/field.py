@@ -137,8 +137,10 @@ def fly(
     with exit_on(LogError, f"{run.folder}: cannot read the flight log back: ", code=EXIT_FLIGHT_FAILED):
         flight = read_log(run.folder)
         report = flight_report(flight, read_meshes(run.folder))
-    for renderable in report_tables(report):
-        console.print(renderable)
+    table, verdict = report_tables(report)
+    console.print(table)
+    if not run.failed:              # a flight cut short has its own verdict below, whatever the drones did
+        console.print(verdict)
     console.print(fly_loop_summary(run.summary), highlight=False)
     console.print(f"log: {run.folder / 'log.csv'}", highlight=False, soft_wrap=True)
     if run.failed:
