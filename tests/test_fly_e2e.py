@@ -304,7 +304,7 @@ def test_silent_tello_refuses_preflight_and_nothing_takes_off(tmp_path):
     assert flown.returncode == 2, flown.stdout + flown.stderr
     lines = flown.stderr.strip().splitlines()
     assert lines[-1] == (f"{path}: pre-flight refused: blue: Tello 'command': "
-                         f"no reply from {ips['blue']} after 3 x 0.3 s")
+                         f"no reply from {ips['blue']} after 6 x 0.3 s")   # FleetTiming.tries
     assert "Traceback" not in flown.stderr
     assert modes == {"red": "landed", "blue": "landed"}
     assert received["blue"] == {}                         # it heard nothing (powered off)
