@@ -458,3 +458,22 @@ def test_check_counts_the_panels_guidance_solves_at_the_flow_panel_size(tmp_path
     solved = len(Guidance.from_scenario(load_scenario(path)).triangles)   # base faces on the ground excluded
     caption = " ".join(result.stdout.split())                            # however rich wrapped it
     assert f"guidance solves {solved} panels of the bodies grown by 0.25 m (panel size 0.8 m)" in caption
+
+
+def test_check_caption_and_warning_count_the_same_guidance_panels(tmp_path):
+    """Issue 12: the caption counted the grown bodies less their bases on the ground, the warning every face."""
+    from pgflow_cli.guidance import Guidance
+    from pgflow_cli.scenario import load_scenario
+
+    data = copy.deepcopy(BASE)
+    data["guidance"]["panel_size"] = 0.2
+    data["buildings"][0]["size"] = [4.0, 2.0, 1.5]       # a broad base on the ground: many faces the ground replaces
+    data["buildings"][1]["center"] = [0.0, 3.5, 0.0]
+    path, _ = _write(tmp_path, data)
+    result = _check(path)
+    assert result.exit_code == 0, result.output
+    text = " ".join(result.output.split())
+    solved = len(Guidance.from_scenario(load_scenario(path)).triangles)
+    assert solved > 3000                                                 # over the warning's threshold
+    assert f"guidance solves {solved} panels of the bodies grown" in text
+    assert f"buildings: guidance solves {solved} panels: the O(n^2) solve" in text

@@ -69,9 +69,6 @@ def scene_summary(scenario) -> str:
 
 def scene_tables(scene) -> list:
     """Rich tables of a checked scene: buildings (meshes), drones, targets; each fits 80 columns."""
-    import numpy as np
-
-    from pgflow_cli.flow import ground_faces
     from pgflow_cli.scenario import WaypointMotion, motion, standoff
     from pgflow_cli.scenario.load import format_point as xyz
 
@@ -87,9 +84,7 @@ def scene_tables(scene) -> list:
         buildings.add_row(mesh.names[0], " + ".join(mesh.shapes), str(len(mesh.mesh.faces)),
                           "yes" if mesh.mesh.is_watertight else "[red]no[/]", f"{mesh.mesh.volume:.3f}",
                           f"{mesh.min_thickness:.3g}", panel, ", ".join(mesh.names[1:]) or "-")
-    # the panels guidance solves: the grown bodies' faces, less their bases on the ground when it is a wall
-    guidance_panels = sum(int(np.count_nonzero(~ground_faces(mesh.mesh.triangles))) if scenario.guidance.ground
-                          else len(mesh.mesh.faces) for mesh in scene.guidance_meshes)
+    guidance_panels = scene.guidance_panels
     flow_panel = scenario.guidance.flow_panel_size or scenario.guidance.panel_size
     buildings.caption = (f"closed: the mesh is watertight; thin: its thinnest part; merged: the buildings "
                          f"joined into it. {sum(len(mesh.mesh.faces) for mesh in scene.meshes)} panels in all; "

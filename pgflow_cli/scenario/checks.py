@@ -40,6 +40,24 @@ class Scene:
     warnings: tuple[ScenarioWarning, ...]
     guidance_meshes: tuple[BuildingMesh, ...] = ()   # the grown bodies guidance solves for
 
+    @property
+    def guidance_panels(self) -> int:
+        """The panels guidance solves (:func:`solved_panels` of the grown bodies)."""
+        return solved_panels(self.guidance_meshes, self.scenario.guidance.ground)
+
+
+def solved_panels(grown: Iterable[BuildingMesh], ground: bool) -> int:
+    """How many panels Guidance solves for the grown bodies: their faces, less those on z = 0 when the ground is on.
+
+    The one count ``check``'s caption and warning and Guidance itself (``len(Guidance.triangles)``) agree on.
+    """
+    import numpy as np
+
+    from pgflow_cli.flow import ground_faces
+
+    return sum(int(np.count_nonzero(~ground_faces(mesh.mesh.triangles))) if ground else len(mesh.mesh.faces)
+               for mesh in grown)
+
 
 def load_scenario(path: str | Path) -> Scenario:
     """Read and fully validate a scenario file (building meshes included).
@@ -252,7 +270,7 @@ def _risks(scenario: Scenario, meshes: tuple[BuildingMesh, ...], grown: tuple[Bu
                                "no flying over it"))
         if np.any(lower[:2] < low[:2]) or np.any(upper[:2] > high[:2]):
             risks.append((loc, "it reaches outside the arena bounds"))
-    panels = sum(len(mesh.mesh.faces) for mesh in grown)
+    panels = solved_panels(grown, guidance.ground)
     if panels > MANY_PANELS:
         risks.append((("buildings",), f"guidance solves {panels} panels: the O(n^2) solve per step will be slow; "
                                       "raise guidance.flow_panel_size"))
