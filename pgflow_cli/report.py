@@ -21,7 +21,7 @@ from pgflow_cli.loop import GUIDED_STATES, STATE_NAMES, State
 from pgflow_cli.logs import FlightLog, FlightSetup, LogError
 
 if TYPE_CHECKING:
-    from pgflow_cli.loop import GuidanceLaw
+    from pgflow_cli.loop import Event, GuidanceLaw
     from pgflow_cli.scenario.models import Scenario
 
 _GUIDED_CODES = tuple(STATE_NAMES.index(name) for name in sorted(GUIDED_STATES))
@@ -44,6 +44,7 @@ class DroneReport:
     collisions: int                 # drone, building and ground contacts begun
     breaches: int                   # geofence breaches begun
     target_distance_m: float | None  # follower: distance to its target at the end (before it began to land)
+    stalls: int = 0                 # ``stalled`` events: no progress to its goal for guidance.stall_s
 
 
 @dataclass(frozen=True)
@@ -62,9 +63,13 @@ def _onsets(flags: np.ndarray) -> np.ndarray:
     return flags & ~before
 
 
-def flight_report(flight: FlightLog, meshes: Sequence) -> FlightReport:
-    """Recompute the flight report from a log and its building ``meshes`` (anything with a ``mesh`` trimesh)."""
+def flight_report(flight: FlightLog, meshes: Sequence, events: "Sequence[Event] | None" = None) -> FlightReport:
+    """Recompute the flight report from a log and its building ``meshes`` (anything with a ``mesh`` trimesh).
+
+    ``events`` are the flight's (for the stalls); None reads them from the log folder's events.csv.
+    """
     from pgflow_cli.geometry import NearClearance
+    from pgflow_cli.logs import read_events
 
     setup = flight.setup
     n = len(setup.names)
@@ -83,6 +88,8 @@ def flight_report(flight: FlightLog, meshes: Sequence) -> FlightReport:
     breaches = _onsets(c.outside).sum(axis=0)
     path = np.linalg.norm(np.diff(p, axis=0), axis=-1).sum(axis=0) if ticks > 1 else np.zeros(n)
     closest = c.separation.min(axis=0)                       # (N, N) over time
+    events = read_events(flight.folder) if events is None else events
+    stalls = [sum(1 for e in events if e.kind == "stalled" and name in e.drones) for name in setup.names]
     drones = []
     for i, name in enumerate(setup.names):
         total = len(setup.goals[i])
@@ -110,7 +117,7 @@ def flight_report(flight: FlightLog, meshes: Sequence) -> FlightReport:
             nearest=setup.names[j] if j is not None else None,
             min_clearance_m=near.minimum(p[:, i]) if near is not None else float("inf"),
             collisions=int(pair[i] + building[i] + ground[i]), breaches=int(breaches[i]),
-            target_distance_m=distance))
+            target_distance_m=distance, stalls=stalls[i]))
     success = all(d.finished and d.collisions == 0 and d.breaches == 0 for d in drones)
     return FlightReport(tuple(drones), ticks, float(flight.t[-1]), success)
 

@@ -21,7 +21,7 @@ import numpy as np
 from pgflow_cli.contacts import ContactMonitor
 from pgflow_cli.loop import Clock, CommandSink, FlightRecorder, GuidanceLaw, Loop, PoseSource, SafetyMonitor
 from pgflow_cli.missions import MissionConfig, Missions, TargetGuard, TargetTrack, targets_from_scenario
-from pgflow_cli.safety import geofence_box
+from pgflow_cli.safety import StallWatch, geofence_box
 from pgflow_cli.scenario.models import standoff
 
 if TYPE_CHECKING:
@@ -129,10 +129,12 @@ def scenario_loop(setup: RunSetup, *, source: PoseSource, sink: CommandSink, mon
 
     The scenario's :class:`~pgflow_cli.missions.Missions` (``lost`` as there),
     its :class:`~pgflow_cli.contacts.ContactMonitor` (collisions, geofence
-    breaches) and its :class:`~pgflow_cli.missions.TargetGuard` (followers hold
-    while their target is outside fly's geofence or inside a grown body) are
-    built here; the contact monitor and the guard run first, ``monitors``
-    (fly's mocap watchdogs, geofence response, Ctrl-C ...) after them.  The contact monitor skips the ticks that ``setup.clearance``'s cheap
+    breaches), its :class:`~pgflow_cli.missions.TargetGuard` (followers hold
+    while their target is outside fly's geofence or inside a grown body) and
+    its :class:`~pgflow_cli.safety.StallWatch` (``stalled`` events) are built
+    here and run first, ``monitors`` (fly's mocap watchdogs, geofence response,
+    Ctrl-C ...) after them.  The contact monitor skips the ticks that
+    ``setup.clearance``'s cheap
     lower bound shows are far from every building, and asks ``clearance``
     (default ``setup.clearance``; the same values through a memo that fly's
     monitors share) on the others.
@@ -149,5 +151,6 @@ def scenario_loop(setup: RunSetup, *, source: PoseSource, sink: CommandSink, mon
     follow = [d.follow for d in scenario.drones]
     guard = TargetGuard(names, follow, geofence_box(np.array(scenario.arena.bounds), scenario.fly.geofence_margin_m),
                         near, standoff(scenario))
+    stall = StallWatch(names, scenario.guidance.stall_s)
     return Loop(names, source, sink, setup.guidance, missions, scenario.guidance.rate_hz,
-                monitors=(contact, guard, *monitors), recorder=recorder, clock=clock, on_tick=on_tick)
+                monitors=(contact, guard, stall, *monitors), recorder=recorder, clock=clock, on_tick=on_tick)

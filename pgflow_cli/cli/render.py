@@ -125,10 +125,11 @@ def report_tables(report) -> list:
                     caption="goals: reached/total, or the target followed and the distance to it at the end; "
                            "done: landed (goals) or done at a stopped target; sep: least distance to another "
                            "drone; clear: least clearance to a building; coll: collisions (drone, building, "
-                           "ground); breach: geofence breaches")
+                           "ground); breach: geofence breaches; stall: no progress to the goal for "
+                           "guidance.stall_s ('stalled' events)")
     for column, justify in (("drone", "left"), ("goals", "left"), ("done s", "right"), ("path m", "right"),
                             ("sep m", "right"), ("to", "left"), ("clear m", "right"),
-                            ("coll", "right"), ("breach", "right")):
+                            ("coll", "right"), ("breach", "right"), ("stall", "right")):
         table.add_column(column, justify=justify, no_wrap=column == "goals", overflow="fold")
     for d in report.drones:
         if d.follow is None:
@@ -140,7 +141,8 @@ def report_tables(report) -> list:
                       "-" if d.nearest is None else f"{d.min_separation_m:.3f}", d.nearest or "-",
                       "-" if d.min_clearance_m == float("inf") else f"{d.min_clearance_m:.3f}",
                       f"[red]{d.collisions}[/]" if d.collisions else "0",
-                      f"[red]{d.breaches}[/]" if d.breaches else "0")
+                      f"[red]{d.breaches}[/]" if d.breaches else "0",
+                      f"[yellow]{d.stalls}[/]" if d.stalls else "0")
     if report.success:
         verdict = "[green]flight OK[/]: every drone finished, no collision, no geofence breach"
     else:

@@ -173,6 +173,9 @@ class Guidance:
         relative error of order 1e-6). The coupled and scale solvers use float32.
     bodies : the closed meshes of the buildings, for the surface guard
         (rebuilt from the triangles if not given).
+    followers : (N,) bool, the vehicles following a moving target: they
+        keep the paper's law inside guidance.goal_zone too (followers of one
+        target settle around it by their sources; None: no followers).
 
     Attributes: method (the solver in use: "exact", "coupled" or "scale"),
     solver (the PanelSolver of all panels; None in the scale mode).
@@ -180,12 +183,13 @@ class Guidance:
 
     def __init__(self, triangles: np.ndarray, config: GuidanceConfig = GuidanceConfig(),
                  drone_radii: np.ndarray | None = None, *, dtype: type = np.float64,
-                 bodies: "Sequence[trimesh.Trimesh] | None" = None):
+                 bodies: "Sequence[trimesh.Trimesh] | None" = None, followers: np.ndarray | None = None):
         self.config = config
         self._freestream = np.array(config.freestream, dtype=float)
         self._radii = None if drone_radii is None else np.ascontiguousarray(drone_radii, dtype=float).reshape(-1)
         if self._radii is not None and np.any(~(self._radii > 0.0)):
             raise ValueError("drone radii must be positive")
+        self._zoned = None if followers is None else ~np.asarray(followers, dtype=bool).reshape(-1)
         tri = np.asarray(triangles, dtype=float).reshape(-1, 3, 3)
         panels = tri[~ground_faces(tri)] if config.ground else tri
         if len(tri) and not len(panels):
@@ -217,7 +221,7 @@ class Guidance:
         triangles = (np.concatenate([m.mesh.triangles for m in meshes]) if meshes
                      else np.zeros((0, 3, 3)))
         return cls(triangles, scenario.guidance, np.array([d.radius for d in scenario.drones]),
-                   bodies=[m.mesh for m in meshes])
+                   bodies=[m.mesh for m in meshes], followers=np.array([d.follow is not None for d in scenario.drones]))
 
     @property
     def triangles(self) -> np.ndarray:
@@ -246,7 +250,8 @@ class Guidance:
     def _onsets(self, x: np.ndarray, g: np.ndarray, interact: bool) -> Onsets:
         radii = self._vehicle_radii(len(x)) if interact else None
         # thousands of vehicles in the scale mode: the pairwise arrays in float32
-        return Onsets(x, g, self.config, radii, SINGLE if self.method == "scale" else np.float64)
+        zoned = self._zoned if interact and self._zoned is not None and len(self._zoned) == len(x) else None
+        return Onsets(x, g, self.config, radii, SINGLE if self.method == "scale" else np.float64, zoned)
 
     def threads(self):
         """A context capping the BLAS threads at guidance.blas_threads (a no-op for null).
@@ -273,12 +278,17 @@ class Guidance:
             return self._flow(x, g, interact)
 
     def _flow(self, x: np.ndarray, g: np.ndarray, interact: bool) -> np.ndarray:
+        onsets = None
         if interact and self.method == "coupled" and 0 < len(x) <= COMPILED_ROWS:
             kernels = compiled_kernels()
-            if kernels is not None:
+            # the compiled step is the paper's law: a step where a goal zone caps a drone's yield takes the numpy twin
+            if kernels is not None and self._near_goals(x, g):
+                onsets = self._onsets(x, g, interact)
+            if kernels is not None and (onsets is None or not onsets.yielding):
                 return self._response.compiled_flow(kernels, np.ascontiguousarray(x), np.ascontiguousarray(g),
                                                     self._vehicle_radii(len(x)))
-        onsets = self._onsets(x, g, interact)
+        if onsets is None:
+            onsets = self._onsets(x, g, interact)
         cfg = self.config
         # the goal sink -t d^3 at distance d pulls at t d / (4 pi), straight at the goal
         v = self._freestream + cfg.target_strength * (g - x) / FOUR_PI
@@ -288,6 +298,15 @@ class Guidance:
         if self._response is not None:
             v = v + self._response.flow(onsets)
         return v
+
+    def _near_goals(self, x: np.ndarray, g: np.ndarray) -> bool:
+        """Whether two or more drones fly and one with a goal (not a follower) is inside its goal zone."""
+        zone = self.config.goal_zone
+        offset = x - g
+        near = np.einsum("kd,kd->k", offset, offset) < zone * zone
+        if self._zoned is not None and len(self._zoned) == len(x):
+            near &= self._zoned
+        return len(x) > 1 and bool(np.any(near))
 
     # -------------------------------------------------------------- commands
 

@@ -37,6 +37,10 @@ _VEHICLE_CHUNK_ELEMENTS = 1 << 15
 #: the chunked product form, which a step of a few drones is made of.
 DIRECT_VEHICLES = 64
 
+#: Within (1 + this) x the contact distance of another vehicle a drone near its goal yields in full again
+#: (the paper's strength): the goal zone's cap never lets a drone press into one it nearly touches.
+CONTACT_GUARD = 0.1
+
 
 class Onsets:
     """One step's point elements: goal sink strengths q (N,), vehicle source strengths (N, N) or None.
@@ -46,18 +50,23 @@ class Onsets:
     vehicle j as a source of strength vehicles[k, j] (and its image with the
     ground) at sources[j]; vehicle_flow (N, 3) is the flow of those sources at
     each vehicle. ``dtype`` of the pairwise arrays (the strengths among them).
+    ``zoned`` (N,) bool: the vehicles whose goal zone caps their yield
+    (guidance.goal_zone; None: every vehicle).
     """
 
     def __init__(self, x: np.ndarray, g: np.ndarray, config: GuidanceConfig, radii: np.ndarray | None,
-                 dtype: type = np.float64):
+                 dtype: type = np.float64, zoned: np.ndarray | None = None):
         self.x, self.g = x, g
         self.q = -config.target_strength * np.linalg.norm(x - g, axis=1) ** 3
         self.vehicles = None
         self.sources = x                                                # the vehicles acting as sources
         self._vehicles32 = None
         self.vehicle_flow = np.zeros_like(x)
+        self.yielding = False                                           # a goal zone's cap acts at this step
         if radii is not None and len(x):
             self._interact(config, radii, dtype)
+            if config.goal_zone > 0.0 and len(x) > 1:
+                self._cap_near_goals(config, radii, zoned)
         elif radii is not None:
             self.vehicles = np.zeros((0, 0), dtype=dtype)
 
@@ -137,6 +146,49 @@ class Onsets:
             dist_sq = np.where(apart, dist_sq, 1.0)
             flow += np.einsum("kj,kjd->kd", np.where(apart, strength, 0.0) / (dist_sq * np.sqrt(dist_sq)), d)
         self.vehicle_flow = flow / FOUR_PI
+
+    def _cap_near_goals(self, config: GuidanceConfig, radii: np.ndarray, zoned: np.ndarray | None) -> None:
+        """The goal zone (guidance.goal_zone, goal_yield): near its goal a drone yields to the others only so far.
+
+        The paper's law deadlocks near close goals: the other vehicles' push at
+        distance D grows as 1/D^5 (strength 1/D^3), the goal's pull t d / (4 pi)
+        vanishes at the goal, so two drones whose goals are a little over a
+        contact apart hover short of them for ever. Inside the zone (d < Z)
+        vehicle k's row of source strengths is scaled so their direct push at
+        it is at most goal_yield x pull / (1 - s(d / Z)), s the smoothstep from
+        0 at the goal to 1 at the zone's edge: no cap at the edge (the paper's
+        law outside), goal_yield x pull at the goal, so the flow always has a
+        goal-ward part of (1 - goal_yield) x pull there and the drone arrives.
+        Within (1 + CONTACT_GUARD) contact distances of another drone the row
+        is back to full strength: the cap buys liveness, not contact. The
+        scaling is of the strengths, so the buildings answer the same onset.
+        Priority falls out of it: the drone nearer its goal (or parked at it)
+        yields less to the others' push, whatever it is to them. ``zoned``
+        (N,) bool: the vehicles that have a goal zone (not followers; None: all).
+        """
+        distance = np.cbrt(-self.q / config.target_strength)              # |x_k - g_k|, from the sink strength
+        rows = np.flatnonzero((distance < config.goal_zone) & (True if zoned is None else zoned))
+        if not len(rows):
+            return
+        edge = np.clip(distance[rows] / config.goal_zone, 0.0, 1.0)
+        left = 1.0 - edge * edge * (3.0 - 2.0 * edge)                     # 1 - smoothstep: 1 at the goal, 0 at the edge
+        pull = config.target_strength * distance[rows] / FOUR_PI
+        push = np.linalg.norm(self.vehicle_flow[rows], axis=1)
+        allowed = config.goal_yield * pull
+        weight = np.where(push * left > allowed, allowed / np.where(push > 0.0, push * left, 1.0), 1.0)
+        delta = self.x[rows, None, :] - self.x[None, :, :]                # (r, N, 3)
+        apart = np.sqrt(np.einsum("rjd,rjd->rj", delta, delta))
+        apart[np.arange(len(rows)), rows] = np.inf                        # not itself
+        contact = radii[rows, None] + radii[None, :]
+        guard = np.clip(((1.0 + CONTACT_GUARD) * contact - apart) / (CONTACT_GUARD * contact), 0.0, 1.0).max(axis=1)
+        weight = np.maximum(weight, guard)
+        capped = weight < 1.0
+        if not np.any(capped):
+            return
+        rows, weight = rows[capped], weight[capped]
+        self.yielding = True
+        self.vehicles[rows] *= weight[:, None].astype(self.vehicles.dtype)
+        self.vehicle_flow[rows] *= weight[:, None]
 
     def take(self, index: np.ndarray, sources: np.ndarray) -> "Onsets":
         """The onsets of the vehicles ``index`` with only the vehicles ``sources`` as sources (float32 strengths)."""

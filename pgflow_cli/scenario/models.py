@@ -148,6 +148,15 @@ class GuidanceConfig(_Model):
     ground_clearance: PositiveFloat = Field(0.1, description="below this height the descent command shrinks linearly to zero at z = 0, m")
     standoff_margin: Number = Field(0.1, ge=0, description="guidance steers around the buildings grown by the largest drone radius "
                                                          "plus this margin, m (potential-flow paths graze the body they avoid)")
+    goal_zone: Number = Field(1.0, ge=0, le=MAX_LENGTH_M, description="within this distance of its own goal a drone yields to the other drones' "
+                                                     "sources only so far: their push at it is capped at goal_yield of its goal's pull at the goal, "
+                                                     "the cap rising smoothly to none at the zone's edge (1/d^3 sources beat the d^3 sink near "
+                                                     "the goal: drones with close goals held each other off them), except within a tenth of the "
+                                                     "contact distance of touching; 0: the paper's law everywhere, m")
+    goal_yield: Number = Field(0.5, gt=0, lt=1, description="the cap of the other drones' push at a drone at its goal, as a fraction of "
+                                                            "its goal's pull (the flow then keeps within asin(goal_yield) of the goal)")
+    stall_s: Number = Field(5.0, gt=0, le=3600, description="a drone whose distance to its goal has not shrunk for this long is "
+                                                                    "logged as stalled (the event 'stalled'), s")
     guard_distance: PositiveFloat = Field(0.05, description="within this distance of a guidance body (or inside it) the command's "
                                                             "component into the body is removed, and inside it a push out is added, m")
     mirror_goals: Flag = Field(False, description="with the ground on, mirror the goal sinks too, so no flow at all crosses z = 0; "
