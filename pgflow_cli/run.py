@@ -21,7 +21,8 @@ import numpy as np
 from pgflow_cli.contacts import ContactMonitor
 from pgflow_cli.loop import Clock, CommandSink, FlightRecorder, GuidanceLaw, Loop, PoseSource, SafetyMonitor
 from pgflow_cli.missions import MissionConfig, Missions, TargetGuard, TargetTrack, targets_from_scenario
-from pgflow_cli.safety import StallWatch, geofence_box
+from pgflow_cli.safety import geofence_box
+from pgflow_cli.stalls import StallWatch
 from pgflow_cli.scenario.models import standoff
 
 if TYPE_CHECKING:
@@ -131,7 +132,7 @@ def scenario_loop(setup: RunSetup, *, source: PoseSource, sink: CommandSink, mon
     its :class:`~pgflow_cli.contacts.ContactMonitor` (collisions, geofence
     breaches), its :class:`~pgflow_cli.missions.TargetGuard` (followers hold
     while their target is outside fly's geofence or inside a grown body) and
-    its :class:`~pgflow_cli.safety.StallWatch` (``stalled`` events) are built
+    its :class:`~pgflow_cli.stalls.StallWatch` (``stalled`` events) are built
     here and run first, ``monitors`` (fly's mocap watchdogs, geofence response,
     Ctrl-C ...) after them.  The contact monitor skips the ticks that
     ``setup.clearance``'s cheap

@@ -20,7 +20,7 @@ from pgflow_cli.guidance.onsets import CONTACT_GUARD, Onsets
 from pgflow_cli.logs import read_events, read_log, read_meshes
 from pgflow_cli.loop import State, TickView
 from pgflow_cli.report import flight_report
-from pgflow_cli.safety import STALL_PROGRESS_M, StallWatch
+from pgflow_cli.stalls import STALL_PROGRESS_M, StallWatch
 from pgflow_cli.scenario import load_scenario
 from pgflow_cli.scenario.models import GuidanceConfig
 from pgflow_cli.sim import run_sim
