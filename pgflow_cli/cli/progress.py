@@ -18,9 +18,9 @@ GUIDANCE_STAGE = "building the guidance (the first run also compiles numba, ~30 
 
 def guidance_stage(scene) -> str:
     """The guidance stage's text for a checked scene: the panels it solves and the set-up's estimated cost."""
-    from pgflow_cli.guidance.build import setup_estimate, solved_panels
+    from pgflow_cli.guidance.build import setup_estimate
 
-    panels = solved_panels(scene.guidance_meshes, scene.scenario.guidance.ground)
+    panels = scene.guidance_panels
     if not panels:
         return GUIDANCE_STAGE
     seconds, size = setup_estimate(panels)

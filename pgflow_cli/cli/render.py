@@ -69,7 +69,7 @@ def scene_summary(scenario) -> str:
 
 def scene_tables(scene) -> list:
     """Rich tables of a checked scene: buildings (meshes), drones, targets; each fits 80 columns."""
-    from pgflow_cli.guidance.build import setup_estimate, solved_panels
+    from pgflow_cli.guidance.build import setup_estimate
     from pgflow_cli.scenario import WaypointMotion, motion, standoff
     from pgflow_cli.scenario.load import format_point as xyz
 
@@ -85,8 +85,7 @@ def scene_tables(scene) -> list:
         buildings.add_row(mesh.names[0], " + ".join(mesh.shapes), str(len(mesh.mesh.faces)),
                           "yes" if mesh.mesh.is_watertight else "[red]no[/]", f"{mesh.mesh.volume:.3f}",
                           f"{mesh.min_thickness:.3g}", panel, ", ".join(mesh.names[1:]) or "-")
-    # the panels guidance solves: the grown bodies' faces, less their bases on the ground when it is a wall
-    guidance_panels = solved_panels(scene.guidance_meshes, scenario.guidance.ground)
+    guidance_panels = scene.guidance_panels
     sizes = sorted({round(mesh.panel_size, 3) for mesh in scene.guidance_meshes}) or [0.0]
     setup_s, setup_bytes = setup_estimate(guidance_panels)
     flow_panel = f"{sizes[0]:g}" if len(sizes) == 1 else f"{sizes[0]:g} to {sizes[-1]:g}"
@@ -130,10 +129,11 @@ def report_tables(report) -> list:
                     caption="goals: reached/total, or the target followed and the distance to it at the end; "
                            "done: landed (goals) or done at a stopped target; sep: least distance to another "
                            "drone; clear: least clearance to a building; coll: collisions (drone, building, "
-                           "ground); breach: geofence breaches")
+                           "ground); breach: geofence breaches; stall: no progress to the goal for "
+                           "guidance.stall_s ('stalled' events)")
     for column, justify in (("drone", "left"), ("goals", "left"), ("done s", "right"), ("path m", "right"),
                             ("sep m", "right"), ("to", "left"), ("clear m", "right"),
-                            ("coll", "right"), ("breach", "right")):
+                            ("coll", "right"), ("breach", "right"), ("stall", "right")):
         table.add_column(column, justify=justify, no_wrap=column == "goals", overflow="fold")
     for d in report.drones:
         if d.follow is None:
@@ -145,7 +145,8 @@ def report_tables(report) -> list:
                       "-" if d.nearest is None else f"{d.min_separation_m:.3f}", d.nearest or "-",
                       "-" if d.min_clearance_m == float("inf") else f"{d.min_clearance_m:.3f}",
                       f"[red]{d.collisions}[/]" if d.collisions else "0",
-                      f"[red]{d.breaches}[/]" if d.breaches else "0")
+                      f"[red]{d.breaches}[/]" if d.breaches else "0",
+                      f"[yellow]{d.stalls}[/]" if d.stalls else "0")
     if report.success:
         verdict = "[green]flight OK[/]: every drone finished, no collision, no geofence breach"
     else:
