@@ -8,7 +8,9 @@ noise drawn per run, so no two are alike) are flown four ways, each timed:
   does at best);
 - the sweep in this process (``--workers 0``): the reference plus the
   sweep's own work per run (validating the varied scenario, reading the
-  log back for its row, writing runs.csv);
+  log back for its row, writing runs.csv); the two are timed twice, in the
+  order reference, sweep, sweep, reference, so a load that drifts while
+  the bench runs weighs on both alike;
 - the sweep on a LocalCluster of 1 and of 2 worker processes, each
   cluster started and warmed (one run per worker) before the clock starts.
 
@@ -90,8 +92,11 @@ def bench_sweep(scenario_path: Path = DEFAULT_SCENARIO, runs: int = 8) -> dict:
         path.write_text(SWEEP.format(scenario=json.dumps(str(scenario_path.resolve())), runs=runs))
         campaign = load_campaign(path)
         _reference(campaign.specs[:1], scenario_path, folder / "warm")    # numba's kernels and the solver loaded
-        reference = _reference(campaign.specs, scenario_path, folder / "reference")
-        in_process, rows = _sweep(campaign, folder / "in-process", Engine(workers=0))
+        # reference, sweep, sweep, reference: a load that drifts during the bench weighs on both alike
+        first = _reference(campaign.specs, scenario_path, folder / "reference-1")
+        in_process = [_sweep(campaign, folder / f"in-process-{k}", Engine(workers=0))[0] for k in (1, 2)]
+        reference = first + _reference(campaign.specs, scenario_path, folder / "reference-2")
+        in_process = statistics.mean(in_process)
         clusters = [_on_cluster(campaign, folder, workers) for workers in (1, 2)]
     per_run = statistics.mean(reference)
     result = {
