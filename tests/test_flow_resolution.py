@@ -11,7 +11,8 @@ import pytest
 
 from pgflow_cli.geometry import GeometryError, scene_meshes
 from pgflow_cli.geometry.budget import MAX_GUIDANCE_PANELS
-from pgflow_cli.geometry.resolution import AUTO_PANELS, FEATURE_PANELS, MAX_AUTO_PANEL_M, feature_length
+from pgflow_cli.geometry.resolution import (AUTO_PANELS, FEATURE_PANELS, MAX_AUTO_PANEL_M, auto_panel_sizes,
+                                           feature_length)
 from pgflow_cli.resolution import direction_errors
 from pgflow_cli.scenario import load_scene, standoff
 from pgflow_cli.scenario.models import Scenario
@@ -54,12 +55,22 @@ def test_auto_resolves_a_ring_by_its_hole_and_tube():
 def test_auto_keeps_a_crowded_scene_within_its_budget():
     towers = [{"name": f"t{i}", "shape": "cylinder", "radius": 0.2, "height": 3.0, "center": [x, y, 0]}
               for i, (x, y) in enumerate((x, y) for x in (-3, -1.5, 0, 1.5, 3) for y in (-3, -1.5, 0, 1.5, 3))]
-    scenario = _scenario(towers)
+    scenario = _scenario(towers, panel_size=0.5)
     meshes = scene_meshes(scenario, standoff(scenario))
     # coarsened past the geometry's own choice (the 0.2 m cap; half the grown radius is 0.225 m) to the budget's estimate,
     # which thin cylinders' meshing overshoots by 2.7x (8100 panels): still within the hard limit
-    assert min(m.panel_size for m in meshes) > 0.3
+    assert 0.3 < min(m.panel_size for m in meshes) and max(m.panel_size for m in meshes) <= 0.5
     assert AUTO_PANELS < sum(len(m.mesh.faces) for m in meshes) <= MAX_GUIDANCE_PANELS
+
+
+def test_the_budget_never_solves_a_scene_coarser_than_its_panel_size():
+    # ten boxes at panel_size 0.3 (pgflow bench --setup's scene): the budget alone would take them to 0.5 m, where the
+    # commands' p99 direction error was 49.6 degrees; auto stops at the scene's own panel_size (the old default)
+    boxes = [{"name": f"b{i}", "shape": "box", "size": [1, 1, 2], "center": [3.0 * (i % 5) - 6, 3.0 * (i // 5), 0]}
+             for i in range(10)]
+    scenario = _scenario(boxes, panel_size=0.3)
+    sizes = auto_panel_sizes(scenario, standoff(scenario), lambda building, h: 3 * 14.0 / h ** 2)
+    assert sizes == pytest.approx([0.3] * 10)
 
 
 @pytest.mark.parametrize("name, median_deg, p99_deg", [("paper_s2_gate.yaml", 0.5, 2.0),

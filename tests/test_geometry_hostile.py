@@ -68,9 +68,10 @@ def test_the_grown_bodies_have_their_own_budget(tmp_path):
     path.write_text(text)
     line = _refused(path)
     assert "panels for guidance" in line and f"{MAX_GUIDANCE_PANELS:,}" in line and "flow_panel_size" in line, line
-    # the automatic size coarsens the 200 m grown body to its budget instead
+    # the automatic size is never coarser than the scene's panel_size either (geometry.resolution): refused alike
     path.write_text(text.replace(", flow_panel_size: 0.25", ""))
-    assert runner.invoke(app, ["check", str(path)]).exit_code == 0
+    line = _refused(path)
+    assert "panels for guidance" in line and "flow_panel_size" in line, line
 
 
 def test_the_estimate_brackets_what_meshing_gives():

@@ -5,9 +5,11 @@ size follows their own geometry, not the clearance mesh's ``panel_size``: each
 grown body gets :data:`FEATURE_PANELS` panels across its smallest feature
 (:func:`feature_length`: the thinnest wall, the narrowest opening, the
 tightest curvature radius), at most :data:`MAX_AUTO_PANEL_M`; a scene
-estimated over :data:`AUTO_PANELS` panels is coarsened as a whole to that
-budget (never past a body's thinnest wall: a wall of thickness t at panel
-size h gives cond(A) ~ h/t). What this costs in command direction against
+estimated over :data:`AUTO_PANELS` panels is coarsened as a whole towards that
+budget, but never past the larger of :data:`MAX_AUTO_PANEL_M` and the
+buildings' own ``panel_size`` (the old default: a scene is never solved
+coarser than before) nor past a body's thinnest wall (a wall of thickness t
+at panel size h gives cond(A) ~ h/t). What this costs in command direction against
 solves at half these sizes is measured in tests/test_flow_resolution.py and
 stated in the README.
 """
@@ -55,7 +57,10 @@ def auto_panel_sizes(scenario: Scenario, standoff_m: float, estimate) -> list[fl
     total = sum(estimate(b, h) for b, h in zip(scenario.buildings, sizes))
     if total > AUTO_PANELS:
         scale = math.sqrt(total / AUTO_PANELS)        # panels go as 1 / h^2
-        sizes = [h * scale for h in sizes]
+        # never coarser than the old default (the buildings' panel_size) or the automatic cap: a budget bought
+        # with 0.5 m panels on the ten-box bench scene cost a p99 of 49.6 degrees in command direction
+        coarsest = max(MAX_AUTO_PANEL_M, scenario.guidance.panel_size)
+        sizes = [max(h, min(h * scale, coarsest)) for h in sizes]
     return sizes
 
 
