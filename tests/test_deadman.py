@@ -6,7 +6,6 @@ against a virtual arena on 127.0.0.145-148 (this file's own addresses).
 
 from __future__ import annotations
 
-import os
 import signal
 import socket
 import subprocess

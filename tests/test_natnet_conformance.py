@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from pgflow_cli.natnet import (MessageId, MotiveServer, NatNetClient, ServerInfo, decode_frame_of_data, decode_header,
-                               decode_server_info, encode_connect, encode_request, encode_server_info)
+                               encode_connect, encode_request, encode_server_info)
 from pgflow_cli.natnet.commands import INVALID_ARGUMENT, INVALID_OPERATION, encode_text_request
 from pgflow_cli.natnet.jumps import JumpFilter, Verdict
 from pgflow_cli.natnet.udp import stream_mismatch

@@ -23,7 +23,6 @@ topic                            schema              what
 
 from __future__ import annotations
 
-import json
 from typing import Mapping, Sequence
 
 import numpy as np

@@ -42,8 +42,6 @@ from pgflow_cli.guidance.responses import box_distance
 from pgflow_cli.scenario.models import Drone, GuidanceConfig, standoff
 
 if TYPE_CHECKING:
-    from collections.abc import Sequence
-
     import trimesh
 
     from pgflow_cli.scenario.models import Scenario
