@@ -13,15 +13,16 @@ only the two edges differ, and fly adds its own safety monitors:
   when its pose goes stale (:class:`~pgflow_cli.safety.TargetWatchdog`);
 * :class:`TelloCommands` (the command sink) sends every drone that is not
   landing one rc packet per tick through a :class:`~pgflow_cli.tello.TelloFleet`
-  (ENU velocity rotated with the mocap yaw), and ``land`` once to a drone that
-  enters LANDING.
+  (ENU velocity rotated with the mocap yaw; a CLEARING drone, moving off a
+  building to land, gets rc too), and ``land`` once to a drone that enters LANDING.
 
 :func:`preflight` checks mocap and Tellos before anything takes off (raising
 :class:`~pgflow_cli.safety.PreflightRefused`); :func:`run_fly` takes off, runs
 the loop paced to the wall clock with the safety monitors of
 :mod:`pgflow_cli.safety`, and lands everything that is still up however the
 loop ends.  While it runs, the first SIGINT (Ctrl-C) or SIGTERM lands every
-drone, the second sends ``emergency`` to every drone and stops the loop
+drone through the loop (each moved off any building first, :mod:`pgflow_cli.landing`),
+the second sends ``emergency`` to every drone and stops the loop
 (:class:`~pgflow_cli.safety.FlightInterrupts`).
 
 All positions ENU metres, velocities m/s, times s.
@@ -365,6 +366,8 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
         # a landing drone lost this long is down by its own land manoeuvre: its mission is over
         loop = scenario_loop(setup, source=mocap, sink=sink, monitors=monitors, clearance=clearance,
                              lost=lambda: mocap.lost_for(cfg.mocap_land_age_s + cfg.lost_landing_s),
+                             # a pose this old cannot guide a drone off a building: it lands straight down
+                             stale=lambda: mocap.lost_for(cfg.mocap_hold_age_s),
                              recorder=recorder, clock=WallClock(),
                              on_tick=on_tick if dry_run else chain_ticks(deadman.beat, on_tick))
         with FlightInterrupts(sink, switch) as interrupts, nullcontext() if dry_run else deadman:

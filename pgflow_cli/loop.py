@@ -50,13 +50,23 @@ class State(IntEnum):
     LANDING = 3     # the land manoeuvre (the sink lands the drone)
     LANDED = 4      # on the ground, motors off
     HOLDING = 5     # zero velocity this tick on a safety monitor's request; the mission resumes after
+    CLEARING = 6    # sent to land above a building: guided off its footprint first, then LANDING
 
 
 STATE_NAMES: tuple[str, ...] = tuple(s.name.lower() for s in State)
 GUIDED_STATES: frozenset[str] = frozenset({"flying", "following"})
 
 # State codes as plain ints for the per-tick array compares (an IntEnum member lookup costs more than they do)
-_FLYING, _FOLLOWING = int(State.FLYING), int(State.FOLLOWING)
+_FLYING, _FOLLOWING, _CLEARING = int(State.FLYING), int(State.FOLLOWING), int(State.CLEARING)
+
+
+def airborne(states: np.ndarray) -> np.ndarray:
+    """(N,) True where a drone's flight is its mission's: not yet sent to land (CLEARING, LANDING, LANDED).
+
+    Safety monitors act on these only: a drone moving off a building to land, or landing, is on its way down.
+    """
+    states = np.asarray(states)
+    return (states != State.LANDING) & (states != State.LANDED) & (states != State.CLEARING)
 
 
 class Action(IntEnum):
@@ -201,8 +211,12 @@ class MissionPlan(Protocol):
         """Advance to ``t`` given ``positions`` (N, 3); return the goals (N, 3) and the events."""
         ...
 
-    def land(self, mask: np.ndarray) -> np.ndarray:
-        """Switch the drones in ``mask`` (N,) to LANDING (unless down); return who switched."""
+    def land(self, mask: np.ndarray, tick: int, t: float) -> list[Event]:
+        """Send the drones in ``mask`` (N,) to land (CLEARING or LANDING, unless already); return the events."""
+        ...
+
+    def down(self) -> np.ndarray:
+        """(N,) True where a drone is presumed down without being seen down (its pose lost while it landed)."""
         ...
 
     def terminal(self) -> np.ndarray:
@@ -300,7 +314,13 @@ class Loop:
             t1 = time.perf_counter()
             goals, events = self.missions.update(tick, t, positions)
             t2 = time.perf_counter()
-            guided = np.asarray(self.guidance.commands(positions, goals), dtype=float).reshape(n, 3)
+            down = self.missions.down()
+            sources = positions
+            if np.count_nonzero(down):
+                # a drone presumed down lies on the floor below its last pose: its source is there, not in the air
+                sources = positions.copy()
+                sources[down, 2] = 0.0
+            guided = np.asarray(self.guidance.commands(sources, goals), dtype=float).reshape(n, 3)
             t3 = time.perf_counter()
 
             states = self.missions.states.copy()
@@ -315,12 +335,12 @@ class Loop:
                 events.extend(response.events)
             acting = actions is not no_action
             if acting:
-                self.missions.land(actions == Action.LAND)
+                events.extend(self.missions.land(actions == Action.LAND, tick, t))
             states = self.missions.states.copy()
             # states rarely change from one tick to the next: who is guided is worked out again only when they do
             if (key := states.tobytes()) != guided_key:
                 guided_key = key
-                is_guided = (states == _FLYING) | (states == _FOLLOWING)
+                is_guided = (states == _FLYING) | (states == _FOLLOWING) | (states == _CLEARING)
                 all_guided = np.count_nonzero(is_guided) == n
             invalid = no_invalid
             if not math.isfinite(np.add.reduce(guided, axis=None)):   # a finite sum has no NaN or inf in it

@@ -21,19 +21,20 @@ from typing import TYPE_CHECKING, Callable, Mapping, Protocol, Sequence
 import numpy as np
 
 from pgflow_cli.geometry.clearance import inside_box
-from pgflow_cli.loop import Action, Event, SafetyResponse, State, TickView
+from pgflow_cli.loop import Action, Event, SafetyResponse, State, TickView, airborne
 from pgflow_cli.scenario.models import RandomWalkMotion, Scenario, WaypointMotion, motion
 
 if TYPE_CHECKING:
     from pgflow_cli.geometry import ClearanceFn, NearClearance
+    from pgflow_cli.landing import SafeLanding
 
 log = logging.getLogger(__name__)
 
 # relative widening of a threshold that a quick pre-test compares against, far above float64 rounding
 _ROUNDING = 1e-9
 # State codes as plain ints for the per-tick array compares (an IntEnum member lookup costs more than they do)
-_FLYING, _FOLLOWING, _HOVERING, _LANDING, _LANDED = (int(s) for s in (State.FLYING, State.FOLLOWING, State.HOVERING,
-                                                                   State.LANDING, State.LANDED))
+_FLYING, _FOLLOWING, _HOVERING, _LANDING, _LANDED, _CLEARING = (
+    int(s) for s in (State.FLYING, State.FOLLOWING, State.HOVERING, State.LANDING, State.LANDED, State.CLEARING))
 # a random-walk step into a building is retried with this many fresh headings before standing still
 _MAX_HEADING_TRIES = 16
 
@@ -79,6 +80,17 @@ class Missions:
         fly.lost_landing_s``): a landing drone that is lost ends its mission,
         though the log never shows it landed (the flight report counts it as
         not finished).  None (sim): a mission ends only as the log shows.
+    landing : SafeLanding or None
+        Where drones may land (:mod:`pgflow_cli.landing`): a drone sent to land
+        (mission complete, or :meth:`land`) above a building's footprint with a
+        fresh pose is CLEARING, guided to the nearest clear spot at its height,
+        and LANDING once clear (or ``landing.timeout_s`` later, where it is).
+        None: every landing comes straight down.
+    stale : callable () -> (N,) bool, or None
+        The drones whose pose is too old to guide them (fly: older than
+        ``fly.mocap_hold_age_s``): they land straight down, from wherever they
+        are, even above a building (nothing can steer them off it blind).
+        None (sim): every pose is fresh.
 
     ``states`` (N,) State codes and ``goal_index`` (N,) are read by the
     loop; they change only through :meth:`update` and :meth:`land`.
@@ -86,7 +98,8 @@ class Missions:
 
     def __init__(self, names: Sequence[str], starts: np.ndarray, goals: Sequence[Sequence[Sequence[float]]],
                  follow: Sequence[str | None], targets: Mapping[str, TargetTrack], config: MissionConfig,
-                 lost: Callable[[], np.ndarray] | None = None):
+                 lost: Callable[[], np.ndarray] | None = None, landing: "SafeLanding | None" = None,
+                 stale: Callable[[], np.ndarray] | None = None):
         self.names = tuple(names)
         n = len(self.names)
         self.config = config
@@ -120,6 +133,8 @@ class Missions:
         self._followers = np.flatnonzero(self.is_follower)                     # (F,) drone indices
         self._follower_targets = self._follow_index[self._followers]            # (F,) their target indices
         self._lost = lost
+        self._landing, self._stale = landing, stale
+        self._positions = starts.copy()                 # (N, 3) as of the last update: where land() finds them
 
     def _event(self, tick: int, t: float, kind: str, i: int, detail: str) -> Event:
         return Event(t, tick, kind, (self.names[i],), detail)
@@ -158,8 +173,13 @@ class Missions:
             land_now = (states == _HOVERING) & self._not_follower & (t >= self._hover_until)
             for i in np.flatnonzero(land_now):
                 events.append(self._event(tick, t, "landing", i, "mission complete"))
-            states[land_now] = State.LANDING
-            self._landings_begun = True
+            events += self._send_down(tick, t, land_now, positions)
+
+        if self._landings_begun and np.count_nonzero(states == _CLEARING):
+            chosen = np.flatnonzero(states == _CLEARING)
+            done, said = self._landing.advance(tick, t, chosen, positions, self._stale_now())
+            states[chosen[done]] = State.LANDING
+            events += said
 
         if self._landings_begun:
             landing = states == _LANDING
@@ -185,14 +205,39 @@ class Missions:
             for i in np.flatnonzero(done):
                 events.append(self._event(tick, t, "follow_done", i, "target stopped, drone within follow radius"))
             states[done] = State.HOVERING
+        clearing = states == _CLEARING
+        if np.count_nonzero(clearing):
+            goals[clearing] = self._landing.spots[clearing]
+        self._positions = positions
         return goals, events
 
-    def land(self, mask: np.ndarray) -> np.ndarray:
-        """Switch the drones in ``mask`` (N,) to LANDING (unless landed); return who switched."""
-        switch = np.asarray(mask, dtype=bool) & (self.states != State.LANDING) & (self.states != State.LANDED)
-        self.states[switch] = State.LANDING
+    def land(self, mask: np.ndarray, tick: int, t: float) -> list[Event]:
+        """Send the drones in ``mask`` (N,) to land (CLEARING or LANDING, unless already); return the events."""
+        states = self.states
+        switch = np.asarray(mask, dtype=bool) & (states != _LANDING) & (states != _LANDED) & (states != _CLEARING)
+        return self._send_down(tick, t, switch, self._positions)
+
+    def down(self) -> np.ndarray:
+        """(N,) True where a landing drone's pose has been lost so long that it is presumed down (``lost``)."""
+        if self._lost is None or not self._landings_begun:
+            return np.zeros(len(self.names), dtype=bool)
+        return (self.states == _LANDING) & self._lost()
+
+    def _send_down(self, tick: int, t: float, mask: np.ndarray, positions: np.ndarray) -> list[Event]:
+        """Drones ``mask`` (N,) land: CLEARING where above a footprint with a fresh pose, else LANDING."""
+        if not np.count_nonzero(mask):
+            return []
         self._landings_begun = True
-        return switch
+        if self._landing is None:
+            self.states[mask] = State.LANDING
+            return []
+        chosen = np.flatnonzero(mask)
+        clearing, events = self._landing.begin(tick, t, chosen, positions, self._stale_now())
+        self.states[chosen] = np.where(clearing, State.CLEARING, State.LANDING)
+        return events
+
+    def _stale_now(self) -> np.ndarray:
+        return self._stale() if self._stale is not None else np.zeros(len(self.names), dtype=bool)
 
     def terminal(self) -> np.ndarray:
         """(N,) True where a drone's mission is over: landed, a follower done at a stopped target, or lost landing."""
@@ -259,7 +304,7 @@ class TargetGuard:
         if not np.count_nonzero(blocked) and not np.count_nonzero(self._blocked):
             return self._idle
         states = np.asarray(view.states)
-        crew = self.followers & (states != _LANDING) & (states != _LANDED)      # (T, N)
+        crew = self.followers & airborne(states)                                # (T, N)
         events: list[Event] = []
         for j in np.flatnonzero(blocked & ~self._blocked):
             where = "outside the geofence" if outside[j] else (

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 
 from pgflow_cli.contacts import contacts
-from pgflow_cli.loop import GUIDED_STATES, STATE_NAMES, State
+from pgflow_cli.loop import GUIDED_STATES, STATE_NAMES, State, airborne
 from pgflow_cli.logs import FlightLog, FlightSetup, LogError
 
 if TYPE_CHECKING:
@@ -104,7 +104,7 @@ def flight_report(flight: FlightLog, meshes: Sequence, events: "Sequence[Event] 
             reached = 0
             done = states == State.HOVERING
             # at the end of its follow: before it began to land (fly lands every drone when its time is over)
-            up = np.flatnonzero((states != State.LANDING) & (states != State.LANDED))
+            up = np.flatnonzero(airborne(states))
             last = int(up[-1]) if len(up) else ticks - 1
             distance = float(np.linalg.norm(p[last, i] - flight.goals[last, i]))
             finished = distance <= setup.mission.follow_radius_m

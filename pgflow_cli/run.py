@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 import numpy as np
 
 from pgflow_cli.contacts import ContactMonitor
+from pgflow_cli.landing import Footprints, SafeLanding
 from pgflow_cli.loop import Clock, CommandSink, FlightRecorder, GuidanceLaw, Loop, PoseSource, SafetyMonitor
 from pgflow_cli.missions import MissionConfig, Missions, TargetGuard, TargetTrack, targets_from_scenario
 from pgflow_cli.safety import geofence_box
@@ -124,11 +125,13 @@ def viewed(log: FlightRecorder, view: FlightRecorder | None) -> FlightRecorder:
 
 def scenario_loop(setup: RunSetup, *, source: PoseSource, sink: CommandSink, monitors: Sequence[SafetyMonitor] = (),
                   clearance: "ClearanceFn | None" = None, lost: Callable[[], np.ndarray] | None = None,
+                  stale: Callable[[], np.ndarray] | None = None,
                   recorder: FlightRecorder | None = None, clock: Clock | None = None,
                   on_tick: Callable[[float], None] | None = None) -> Loop:
     """The loop of ``setup``'s scenario: the one wiring ``sim`` and ``fly`` both run.
 
-    The scenario's :class:`~pgflow_cli.missions.Missions` (``lost`` as there),
+    The scenario's :class:`~pgflow_cli.missions.Missions` (``lost`` and ``stale`` as there; its landings
+    move off the buildings' footprints first, :class:`~pgflow_cli.landing.SafeLanding`),
     its :class:`~pgflow_cli.contacts.ContactMonitor` (collisions, geofence
     breaches), its :class:`~pgflow_cli.missions.TargetGuard` (followers hold
     while their target is outside fly's geofence or inside a grown body) and
@@ -143,15 +146,18 @@ def scenario_loop(setup: RunSetup, *, source: PoseSource, sink: CommandSink, mon
     scenario = setup.scenario
     names = list(setup.names)
     starts = np.array([d.start for d in scenario.drones], dtype=float)
+    fence = geofence_box(np.array(scenario.arena.bounds), scenario.fly.geofence_margin_m)
+    landing = SafeLanding(names, Footprints.from_meshes(setup.meshes),
+                          np.array([d.radius for d in scenario.drones]) + scenario.fly.landing_margin_m, fence,
+                          scenario.fly.landing_offset_s)
     missions = Missions(names, starts, [d.goals or () for d in scenario.drones], [d.follow for d in scenario.drones],
-                        setup.targets, setup.mission, lost=lost)
+                        setup.targets, setup.mission, lost=lost, landing=landing, stale=stale)
     near = setup.clearance
     contact = ContactMonitor(names, np.array([d.radius for d in scenario.drones]),
                              np.array(scenario.arena.bounds, dtype=float), near if clearance is None else clearance,
                              near.lower_bound if near is not None else None)
     follow = [d.follow for d in scenario.drones]
-    guard = TargetGuard(names, follow, geofence_box(np.array(scenario.arena.bounds), scenario.fly.geofence_margin_m),
-                        near, standoff(scenario))
+    guard = TargetGuard(names, follow, fence, near, standoff(scenario))
     stall = StallWatch(names, scenario.guidance.stall_s)
     return Loop(names, source, sink, setup.guidance, missions, scenario.guidance.rate_hz,
                 monitors=(contact, guard, stall, *monitors), recorder=recorder, clock=clock, on_tick=on_tick)

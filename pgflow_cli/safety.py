@@ -28,7 +28,7 @@ condition begins or ends, never every tick):
 Drones that are landing or landed are left alone by every monitor: the land
 manoeuvre is the drone's own.  :class:`FlightInterrupts` turns Ctrl-C into
 those requests: the first SIGINT or SIGTERM of a flight trips the
-:class:`LandSwitch` and lands every drone, the second sends ``emergency``.
+:class:`LandSwitch` (the loop lands every drone, off the buildings first), the second sends ``emergency``.
 All positions ENU metres, times seconds.
 """
 
@@ -44,7 +44,7 @@ from typing import TYPE_CHECKING, Callable, Protocol, Sequence
 import numpy as np
 
 from pgflow_cli.geometry.clearance import inside_box
-from pgflow_cli.loop import LOOP_TIME_SLACK, Action, Event, SafetyResponse, State, TickView
+from pgflow_cli.loop import LOOP_TIME_SLACK, Action, Event, SafetyResponse, State, TickView, airborne
 from pgflow_cli.scenario.load import format_point
 from pgflow_cli.scenario.models import RigidBodyTarget, WaypointTarget
 
@@ -173,11 +173,6 @@ def check_batteries(names: Sequence[str], batteries_pct: Sequence[int],
 
 # ------------------------------------------------------------------ monitors
 
-def _airborne(states: np.ndarray) -> np.ndarray:
-    states = np.asarray(states)
-    return (states != State.LANDING) & (states != State.LANDED)
-
-
 def _actions(land: np.ndarray, hold: np.ndarray) -> np.ndarray:
     return np.where(land, Action.LAND, np.where(hold, Action.HOLD, Action.NONE)).astype(np.int8)
 
@@ -206,8 +201,8 @@ class MocapWatchdog:
 
     def check(self, view: TickView) -> SafetyResponse:
         ages = np.asarray(view.ages, dtype=float)
-        airborne = _airborne(view.states)
-        stale, lost = stale_stages(ages, airborne, self.hold_age_s, self.land_age_s)
+        up = airborne(view.states)
+        stale, lost = stale_stages(ages, up, self.hold_age_s, self.land_age_s)
         events: list[Event] = []
         for i in np.flatnonzero(stale & ~lost & ~self._stale):
             events.append(Event(view.t, view.tick, "mocap_stale", (self.names[i],),
@@ -215,7 +210,7 @@ class MocapWatchdog:
         for i in np.flatnonzero(lost):
             events.append(Event(view.t, view.tick, "mocap_lost", (self.names[i],),
                                 f"pose {ages[i]:.3f} s old (> {self.land_age_s:g} s): landing"))
-        for i in np.flatnonzero(self._stale & airborne & ~stale):
+        for i in np.flatnonzero(self._stale & up & ~stale):
             events.append(Event(view.t, view.tick, "mocap_recovered", (self.names[i],),
                                 f"pose {ages[i]:.3f} s old: resuming"))
         self._stale = stale
@@ -243,8 +238,7 @@ class TargetWatchdog:
 
     def check(self, view: TickView) -> SafetyResponse:
         ages = np.asarray(self.ages(), dtype=float)
-        airborne = _airborne(view.states)
-        crew = self.followers & airborne                              # (T, N) the followers still up
+        crew = self.followers & airborne(view.states)                             # (T, N) the followers still up
         stale, lost = stale_stages(ages, crew.any(axis=1), self.hold_age_s, self.land_age_s)
         events: list[Event] = []
 
@@ -294,7 +288,7 @@ class Geofence:
 
     def check(self, view: TickView) -> SafetyResponse:
         outside, near = self.breaches(view.positions)
-        breach = _airborne(view.states) & (outside | near)
+        breach = airborne(view.states) & (outside | near)
         begun = breach & np.isnan(self._since)
         self._since = np.where(breach, np.where(begun, view.t, self._since), math.nan)
         land = breach & (view.t - self._since >= self.hold_s - LOOP_TIME_SLACK)
@@ -308,7 +302,7 @@ class Geofence:
         for i in np.flatnonzero(land):
             events.append(Event(view.t, view.tick, "geofence_land", (self.names[i],),
                                 f"{where(i)} for {view.t - self._since[i]:.2f} s: landing"))
-        for i in np.flatnonzero(self._breach & ~breach & _airborne(view.states)):
+        for i in np.flatnonzero(self._breach & ~breach & airborne(view.states)):
             events.append(Event(view.t, view.tick, "geofence_clear", (self.names[i],), "back inside: resuming"))
         self._breach = breach
         return SafetyResponse(_actions(land, breach), tuple(events))
@@ -347,7 +341,7 @@ class ProximityAlarm:
         near = np.zeros(n, dtype=bool)
         if self.clearance is not None:
             gaps = np.asarray(self.clearance(p.reshape(-1, 3)), dtype=float)
-            near = _airborne(view.states) & (gaps < self.radii + self.clearance_margin_m)
+            near = airborne(view.states) & (gaps < self.radii + self.clearance_margin_m)
             for i in np.flatnonzero(near & ~self._near):
                 events.append(Event(view.t, view.tick, "clearance_alarm", (self.names[i],),
                                     f"{gaps[i]:.3f} m from a building (< radius + {self.clearance_margin_m:g} m)"))
@@ -385,7 +379,7 @@ class LandSwitch:
         n = len(self.names)
         if not self.triggered:
             return SafetyResponse(np.zeros(n, dtype=np.int8))
-        return SafetyResponse(np.where(_airborne(view.states), Action.LAND, Action.NONE).astype(np.int8),
+        return SafetyResponse(np.where(airborne(view.states), Action.LAND, Action.NONE).astype(np.int8),
                               self.announce(view.t, view.tick))
 
     def announce(self, t: float, tick: int) -> tuple[Event, ...]:
@@ -427,9 +421,7 @@ class TickClearance:
 # -------------------------------------------------------------- interruptions
 
 class StopSink(Protocol):
-    """Where the interrupts stop a flight (:class:`pgflow_cli.fly.TelloCommands`): both calls never block."""
-
-    def land_all(self) -> tuple[str, ...]: ...
+    """Where the second interrupt stops a flight (:class:`pgflow_cli.fly.TelloCommands`): never blocks."""
 
     def emergency(self) -> None: ...
 
@@ -441,10 +433,12 @@ class EmergencyStop(Exception):
 class FlightInterrupts:
     """Staged signal handling during a flight (a context manager; main thread only).
 
-    First signal: ``switch.trigger`` (the loop lands everyone and watches them
-    down) and ``sink.land_all()`` at once.  Second: ``sink.emergency()`` and
-    :class:`EmergencyStop` is raised in the loop.  Fleet calls go through
-    threads: a signal handler runs in the main thread, possibly while the loop
+    First signal: ``switch.trigger`` only: the loop lands everyone at its next
+    tick, each moved off any building's footprint first
+    (:mod:`pgflow_cli.landing`), and watches them down.  Second:
+    ``sink.emergency()`` (motors off: every drone falls where it is) and
+    :class:`EmergencyStop` is raised in the loop.  The emergency goes through a
+    thread: a signal handler runs in the main thread, possibly while the loop
     holds the fleet's send lock.
     """
 
@@ -463,9 +457,10 @@ class FlightInterrupts:
         self.count += 1
         name = signal.Signals(signum).name
         if self.count == 1:
+            # the loop lands them at its next tick, each moved off any building first (a fleet-wide land now
+            # would drop them onto roofs); a loop that has stopped ticking is the dead-man's switch's to land
             log.warning("%s: landing every drone (again for emergency)", name)
             self.switch.trigger(f"{name} received")
-            self._run(self.sink.land_all)
             return
         self._run(self.sink.emergency)
         raise EmergencyStop(f"{name} received twice: emergency sent to every drone")

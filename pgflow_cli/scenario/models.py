@@ -399,6 +399,8 @@ class FlyConfig(_Model):
     lost_landing_s: PositiveFloat = Field(5.0, description="a drone sent to land without mocap counts as down this long after, s")
     geofence_margin_m: Number = Field(0.3, ge=0, description="the geofence is the arena bounds shrunk by this on every side, m")
     building_margin_m: Number = Field(0.0, ge=0, description="closer than radius + this to a building breaches the geofence, m")
+    landing_margin_m: Number = Field(0.2, ge=0, le=10, description="a landing drone closer (horizontally) than radius + this to a building's footprint first moves off it, m")
+    landing_offset_s: PositiveFloat = Field(10.0, le=600, description="a drone moving off a building to land comes straight down if not clear this long after, s")
     breach_hold_s: Number = Field(0.5, ge=0, description="a drone outside the geofence holds this long, then lands, s")
     separation_alarm_m: Number = Field(0.5, ge=0, description="an alarm is logged when two drones' centres come closer, m")
     clearance_alarm_m: Number = Field(0.1, ge=0, description="an alarm is logged within radius + this of a building, m")
