@@ -118,7 +118,8 @@ class CommandSink(Protocol):
 class GuidanceLaw(Protocol):
     """Velocity commands (N, 3) m/s for drones at ``positions`` (N, 3) going to ``goals`` (N, 3).
 
-    A law may also offer ``threads()``, a context the loop enters once around all its ticks.
+    A law may also offer ``threads()``, a context the loop enters once around all its ticks, and
+    ``among(active)``, the law for the vehicles ``active`` (N,) bool only (see :meth:`Loop._guided_without`).
     """
 
     def commands(self, positions: np.ndarray, goals: np.ndarray) -> np.ndarray: ...
@@ -282,6 +283,27 @@ class Loop:
         self.recorder = recorder
         self.clock = clock
         self.on_tick = on_tick
+        self._narrowed = None   # (drones down as bytes, the law narrowed to the others)
+
+    def _guided_without(self, down: np.ndarray, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """(N, 3) commands with the drones ``down`` (N,) left out: no sources for the others, 0 for themselves.
+
+        A drone presumed down (its pose lost while it landed) is on the floor somewhere below its last pose,
+        not at it: a source kept there would push the others away from a point where nothing is (issue 13:
+        one climbed to 1.9 m and out of the geofence), and one moved to the floor would still lift them
+        (a drone crossing 1 m above the spot climbed 0.33 m).  A law with ``among(active)`` (per-vehicle
+        radii, :class:`pgflow_cli.guidance.Guidance`) is narrowed to the others, once per set of drones down.
+        """
+        keep = ~down
+        guided = np.zeros((len(self.names), 3))
+        if not np.count_nonzero(keep):
+            return guided
+        key = down.tobytes()
+        if self._narrowed is None or self._narrowed[0] != key:
+            among = getattr(self.guidance, "among", None)
+            self._narrowed = (key, among(keep) if among is not None else self.guidance)
+        guided[keep] = np.asarray(self._narrowed[1].commands(positions[keep], goals[keep]), dtype=float).reshape(-1, 3)
+        return guided
 
     def run(self, duration_s: float) -> LoopResult:
         """Run ticks 0, 1, ... until every mission is over or loop time passes ``duration_s``."""
@@ -315,12 +337,10 @@ class Loop:
             goals, events = self.missions.update(tick, t, positions)
             t2 = time.perf_counter()
             down = self.missions.down()
-            sources = positions
             if np.count_nonzero(down):
-                # a drone presumed down lies on the floor below its last pose: its source is there, not in the air
-                sources = positions.copy()
-                sources[down, 2] = 0.0
-            guided = np.asarray(self.guidance.commands(sources, goals), dtype=float).reshape(n, 3)
+                guided = self._guided_without(down, positions, goals)
+            else:
+                guided = np.asarray(self.guidance.commands(positions, goals), dtype=float).reshape(n, 3)
             t3 = time.perf_counter()
 
             states = self.missions.states.copy()

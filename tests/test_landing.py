@@ -176,7 +176,7 @@ def test_sim_lands_a_drone_beside_the_roof_of_its_last_goal(scenario, tmp_path):
     assert not [k for k in kinds if k[1] == ("blue",) and k[0].startswith("landing_")]
 
 
-class FloorWatch:
+class Watch:
     """A guidance law that records the positions it is asked about (and flies nowhere)."""
 
     def __init__(self):
@@ -184,22 +184,36 @@ class FloorWatch:
 
     def commands(self, positions, goals):
         self.seen.append(np.array(positions))
-        return np.zeros_like(positions)
+        return np.ones_like(positions)
 
 
-def test_a_drone_presumed_down_is_a_source_on_the_floor_below_its_last_pose():
+def test_a_drone_presumed_down_is_no_source_for_the_others():
     starts = np.array([[0.0, 0.0, 1.0], [2.0, 0.0, 1.0]])
     lost = np.array([False, False])
     drones = SimulatedDrones(starts, SimConfig(), 1 / 40, seed=0)
     missions = Missions(["a", "b"], starts, [[[3.0, 0.0, 1.0]], [[-2.0, 0.0, 1.0]]], [None, None], {},
                         MissionConfig(), lost=lambda: lost)
-    law = FloorWatch()
+    law = Watch()
     loop = Loop(["a", "b"], drones, drones, law, missions, 40.0)
     missions.land(np.array([True, False]), 0, 0.0)     # a lands ...
     loop.run(0.1)
-    assert law.seen[-1][0, 2] > 0.5                    # ... seen, where it is
+    assert law.seen[-1].shape == (2, 3)                 # ... seen: still a source where it is
     lost[0] = True                                     # ... then lost long enough to be presumed down
     assert list(missions.down()) == [True, False]
     loop.run(0.1)
-    assert law.seen[-1][0, 2] == 0.0 and law.seen[-1][0, 0] == pytest.approx(0.0, abs=1e-9)
-    assert law.seen[-1][1, 2] == pytest.approx(1.0)    # the others are where they are
+    assert law.seen[-1].shape == (1, 3) and law.seen[-1][0, 0] == pytest.approx(2.0, abs=0.2)
+
+
+def test_guidance_among_some_drones_is_the_law_of_those_drones_alone(scenario):
+    from pgflow_cli.guidance import Guidance
+
+    three = scenario.model_copy(update={"drones": scenario.drones + (scenario.drones[1].model_copy(
+        update={"name": "green", "start": (1.0, 1.5, 1.0), "radius": 0.15}),)})
+    law = Guidance.from_scenario(three)
+    x = np.array([[-1.0, 0.2, 1.0], [-0.6, 0.3, 1.1], [1.0, 1.5, 1.0]])
+    g = np.array([[2.0, 0.0, 1.0], [-2.0, 0.0, 1.0], [-1.0, 1.5, 1.0]])
+    keep = np.array([True, False, True])
+    alone = Guidance.from_scenario(three.model_copy(update={"drones": (three.drones[0], three.drones[2])}))
+    assert np.allclose(law.among(keep).commands(x[keep], g[keep]), alone.commands(x[keep], g[keep]), atol=1e-12)
+    # and the dropped drone did push: with it, red's command differs
+    assert not np.allclose(law.commands(x, g)[0], alone.commands(x[keep], g[keep])[0], atol=1e-3)

@@ -29,6 +29,7 @@ capped by :mod:`pgflow_cli.guidance.build`, which holds those effects.
 
 from __future__ import annotations
 
+import copy
 import logging
 from typing import TYPE_CHECKING, Sequence
 
@@ -220,6 +221,18 @@ class Guidance:
                      else np.zeros((0, 3, 3)))
         return cls(triangles, scenario.guidance, np.array([d.radius for d in scenario.drones]),
                    bodies=[m.mesh for m in meshes], followers=np.array([d.follow is not None for d in scenario.drones]))
+
+    def among(self, active: np.ndarray) -> "Guidance":
+        """This law for the vehicles ``active`` (N,) bool only, in their order (their radii and goal zones).
+
+        The others are no sources for them: :class:`pgflow_cli.loop.Loop` flies
+        the drones that are not presumed down with it.  The buildings' response is shared, not rebuilt.
+        """
+        index = np.flatnonzero(np.asarray(active, dtype=bool))
+        part = copy.copy(self)
+        part._radii = None if self._radii is None else self._radii[index]
+        part._zoned = None if self._zoned is None else self._zoned[index]
+        return part
 
     @property
     def triangles(self) -> np.ndarray:

@@ -1,0 +1,150 @@
+"""Safe landings in a rehearsed flight (issue 13 items 5 and 6): `pgflow fly` against a virtual arena.
+
+Red crosses a low hexagonal roof (0.5 m) at 1 m; a Ctrl-C while it is above the roof must move it off and
+land it beside it, and a mocap loss above the roof lands it straight down (it cannot be guided blind).
+A lost drone presumed down no longer repels the others from the air: blue flies over red's last pose.
+Loopback addresses of this file's own: 127.0.0.100 to .109 and .114 to .118.
+"""
+
+from __future__ import annotations
+
+import itertools
+import signal
+from pathlib import Path
+
+import numpy as np
+
+from pgflow_cli.arena import ArenaFaults, MocapDrop, VirtualArena
+from pgflow_cli.geometry import scene_meshes
+from pgflow_cli.landing import Footprints
+from pgflow_cli.logs import read_events, read_log
+from pgflow_cli.loop import State
+from pgflow_cli.scenario import load_scenario
+from test_fly_e2e import TAKEOFF_S, fly, only_log, start_fly, state_codes, wait_until
+
+# blocks of five: .100 and .105, then .114 (.110 to .113 are the shipped loopback twin's)
+_next_block = itertools.chain(iter(range(100, 110, 5)), iter(range(114, 119, 5)))
+HEX = "{name: hex, shape: prism, sides: 6, radius: 0.6, height: 0.5, center: [0, 0, 0]}"
+
+
+def addresses() -> dict[str, str]:
+    base = next(_next_block)
+    return {"server": f"127.0.0.{base}", "local": f"127.0.0.{base + 1}",
+            "red": f"127.0.0.{base + 2}", "blue": f"127.0.0.{base + 3}"}
+
+
+def scenario(tmp_path: Path, ips: dict[str, str], red: str, blue: str, building: str = HEX) -> Path:
+    path = tmp_path / "roof.yaml"
+    path.write_text(f"""
+name: roof-rehearsal
+arena:
+  bounds: [[-3, -3, 0], [3, 3, 2.5]]
+  mocap: {{server: {ips['server']}, local: {ips['local']}, multicast: false, up_axis: y}}
+guidance: {{rate_hz: 40, speed: 0.8, arrival_radius: 0.15, panel_size: 0.25, ground: true}}
+sim: {{land_speed_mps: 2.0}}
+fly: {{preflight_mocap_s: 0.5, lost_landing_s: 0.5, duration_s: 40}}
+buildings:
+  - {building}
+drones:
+  - {{name: red, {red}, rigid_body: 1, tello: {{ip: {ips['red']}, command_timeout_s: 0.3}}}}
+  - {{name: blue, {blue}, rigid_body: 2, tello: {{ip: {ips['blue']}, command_timeout_s: 0.3}}}}
+""")
+    return path
+
+
+def footprint_gap(path: Path, xy: np.ndarray) -> float:
+    return float(Footprints.from_meshes(scene_meshes(load_scenario(path))).distance(np.asarray(xy)[:2])[0][0])
+
+
+def test_sigint_above_the_roof_moves_off_and_lands_beside_it(tmp_path):
+    ips = addresses()
+    path = scenario(tmp_path, ips, red="start: [-2, 0, 1], goals: [[2, 0, 1]]",
+                    blue="start: [-2, -2.2, 1], goals: [[2, -2.2, 1]]")
+    loaded = load_scenario(path)
+    clear = loaded.drones[0].radius + loaded.fly.landing_margin_m
+    with VirtualArena(loaded, takeoff_s=TAKEOFF_S) as arena:
+        process = start_fly(path, tmp_path / "logs")
+        try:
+            red = arena.fakes["red"]
+            over = wait_until(lambda: red.mode == "flying" and np.hypot(*red.pose()[0][:2]) < 0.3, 30.0, 0.005)
+            at_signal = red.pose()[0]
+            process.send_signal(signal.SIGINT)
+            out, err = process.communicate(timeout=30)
+        finally:
+            process.kill()
+        assert wait_until(lambda: set(arena.modes().values()) == {"landed"}, 5.0), arena.modes()
+        landed_at = red.pose()[0]
+        received = {name: fake.received() for name, fake in arena.fakes.items()}
+    assert over, "red never flew above the roof"
+    assert process.returncode == 1, out + err          # cut short by the operator: goals not reached
+    folder = only_log(tmp_path / "logs")
+    events = read_events(folder)
+    kinds = [(e.kind, e.drones) for e in events]
+    assert not [k for k in kinds if k[0].startswith("collision")], kinds
+    offset = [e for e in events if e.kind == "landing_offset"]
+    assert [e.drones for e in offset] == [("red",)] and "above building hex" in offset[0].detail
+    assert ("landing_clear", ("red",)) in kinds
+    # it was above the roof when told, and came down beside it, clear of it by its radius and the margin
+    assert footprint_gap(path, at_signal) == 0.0
+    assert footprint_gap(path, landed_at) >= clear - 0.05, landed_at
+    flight = read_log(folder)
+    states = state_codes(flight, "red")
+    first_landing = int(np.argmax(states == State.LANDING))
+    assert State.CLEARING in states[:first_landing]
+    assert footprint_gap(path, flight.positions[first_landing, 0]) >= clear
+    # one land each, sent by the loop (red's once it was clear), no emergency
+    assert all(r["land"] == 1 and "emergency" not in r for r in received.values()), received
+    print(f"\n[sigint above the roof] signal at {np.round(at_signal, 2)}, landed at {np.round(landed_at, 2)}, "
+          f"{footprint_gap(path, landed_at):.3f} m off the footprint (clear {clear:.2f} m), "
+          f"{np.count_nonzero(states == State.CLEARING)} ticks moving off")
+
+
+def test_mocap_lost_above_the_roof_lands_straight_down_and_says_so(tmp_path):
+    ips = addresses()
+    # red's goal is above the roof's middle; its mocap goes while it brakes there, before it could land
+    path = scenario(tmp_path, ips, red="start: [-1.5, 0, 1], goals: [[0, 0, 1.1]]",
+                    blue="start: [-2, -2.2, 1], goals: [[2, -2.2, 1]]")
+    faults = ArenaFaults(mocap_drops=(MocapDrop("red", 2.2),))
+    with VirtualArena(load_scenario(path), takeoff_s=TAKEOFF_S, faults=faults) as arena:
+        flown = fly(path, tmp_path / "logs")
+        assert wait_until(lambda: set(arena.modes().values()) == {"landed"}, 5.0), arena.modes()
+        landed_at = arena.fakes["red"].pose()[0]
+    assert flown.returncode == 1, flown.stdout + flown.stderr
+    folder = only_log(tmp_path / "logs")
+    red = [(e.kind, e.detail) for e in read_events(folder) if e.drones == ("red",)]
+    kinds = [k for k, _ in red]
+    assert kinds[:2] == ["goal_reached", "mocap_stale"] or kinds[:1] == ["mocap_stale"], red
+    unguided = [d for k, d in red if k == "landing_unguided"]
+    assert len(unguided) == 1 and "above building hex" in unguided[0] and "pose is stale" in unguided[0], red
+    assert "landing_offset" not in kinds
+    # nothing steered it: it came down where it was, over the roof (the fake arena has no roof to stop on)
+    assert footprint_gap(path, landed_at) == 0.0, landed_at
+
+
+def test_a_lost_drone_presumed_down_no_longer_pushes_the_other_off_its_line(tmp_path):
+    ips = addresses()
+    # red is lost at 1 m, 0.4 m beside the middle of blue's line, and lands blind; blue crosses there twice
+    path = scenario(tmp_path, ips, red="start: [0, 0.3, 1], goals: [[0, 0.6, 1]]",
+                    blue="start: [-2.2, 0, 1], goals: [[2.2, 0, 1], [-2.2, 0, 1]]",
+                    building="{name: far, shape: box, size: [0.4, 0.4, 1], center: [0, 2.4, 0]}")
+    faults = ArenaFaults(mocap_drops=(MocapDrop("red", 0.6),))
+    with VirtualArena(load_scenario(path), takeoff_s=TAKEOFF_S, faults=faults) as arena:
+        flown = fly(path, tmp_path / "logs")
+        assert wait_until(lambda: set(arena.modes().values()) == {"landed"}, 5.0), arena.modes()
+    assert flown.returncode == 1, flown.stdout + flown.stderr      # red never finished
+    folder = only_log(tmp_path / "logs")
+    flight = read_log(folder)
+    blue = state_codes(flight, "blue")
+    assert flight.goal_index[-1, 1] == 2 and blue[-1] == State.LANDED
+    kinds = [(e.kind, e.drones) for e in read_events(folder)]
+    assert not [k for k in kinds if k[0].startswith(("geofence", "collision")) and "blue" in k[1]], kinds
+    lost_at = flight.positions[np.argmax(flight.ages[:, 0] > 0.2), 0]
+    assert lost_at[2] > 0.7 and 0.3 <= lost_at[1] <= 0.65, lost_at
+    # where blue passes red's last pose (|x| < 0.6), it stays on its line: red, presumed down, is no source
+    p = flight.positions[:, 1]
+    near = (np.abs(p[:, 0]) < 0.6) & (blue == State.FLYING)
+    assert np.count_nonzero(near) > 10
+    deviation = np.hypot(p[near, 1], p[near, 2] - 1.0)
+    print(f"\n[lost drone] red lost at {np.round(lost_at, 2)}; blue's worst deviation near there "
+          f"{deviation.max():.3f} m, top {p[:, 2].max():.2f} m")
+    assert deviation.max() < 0.15, deviation.max()
