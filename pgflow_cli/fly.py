@@ -314,7 +314,7 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
 
     ``duration_s`` (default ``fly.duration_s``) is the flight time after which
     every drone is landed; the loop then watches them down for up to
-    ``fly.lost_landing_s`` more.  However the loop ends, every drone not down is
+    ``fly.landing_offset_s + fly.lost_landing_s`` more (moving off a roof first, then down).  However the loop ends, every drone not down is
     sent ``land`` (never blocking).  With ``dry_run`` the loop runs on live
     mocap without take-off, rc or land.  Exceptions other than an emergency stop
     propagate, after landing every drone.  A live view gets every event as it is
@@ -384,7 +384,8 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
                         takeoff_s = time.monotonic() - t0
                         recorder.write_events([Event(0.0, 0, "takeoff", names, f"airborne after {takeoff_s:.2f} s")])
                 if takeoff_error is None:
-                    result = loop.run(duration_s + cfg.lost_landing_s)
+                    # landings off a roof may take fly.landing_offset_s before they begin
+                    result = loop.run(duration_s + cfg.landing_offset_s + cfg.lost_landing_s)
                     outcome = result.reason
                     if outcome in ("done", "duration") and "target_lost" in recorder.kinds():
                         outcome = "target lost: its followers were landed"   # safe, but the mission was cut short
