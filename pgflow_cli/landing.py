@@ -32,10 +32,10 @@ from pgflow_cli.loop import LOOP_TIME_SLACK, Event
 _UPWARD_NZ = 1e-6
 #: projected triangles smaller than this (m^2) are dropped (a sliver adds nothing the others do not cover)
 _MIN_AREA_M2 = 1e-12
-#: the ring search around a drone: ring spacing (m), directions per ring, rings asked per batch
+#: the ring search around a drone: ring spacing (m), directions per ring
 _RING_STEP_M = 0.05
 _DIRECTIONS = 72
-_RINGS_PER_BATCH = 20
+_FIRST_RINGS = 4          # rings asked first; each further batch doubles
 #: the spot lies this far past the first clear ring, so that the drone is clear before it arrives, m
 _PAST_EDGE_M = 0.1
 #: candidates per distance evaluation (bounds the (points, triangles) work arrays)
@@ -57,9 +57,7 @@ class Footprints:
         area = 0.5 * np.abs(_cross(b - a, c - a))
         keep = area > _MIN_AREA_M2
         self.triangles, self.owners, self.names = triangles[keep], owners[keep], tuple(names)
-        t = self.triangles
-        self._low = t.min(axis=1).min(axis=0) if len(t) else np.zeros(2)
-        self._high = t.max(axis=1).max(axis=0) if len(t) else np.zeros(2)
+        self._boxes = np.stack([self.triangles.min(axis=1), self.triangles.max(axis=1)], axis=1)   # (n, 2, 2)
 
     @classmethod
     def from_meshes(cls, meshes: Sequence) -> "Footprints":
@@ -75,23 +73,32 @@ class Footprints:
             return cls(np.zeros((0, 3, 2)), np.zeros(0, dtype=int), ())
         return cls(np.concatenate(triangles), np.concatenate(owners), names)
 
-    def distance(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def distance(self, points: np.ndarray, near: np.ndarray | None = None,
+                 reach_m: float = math.inf) -> tuple[np.ndarray, np.ndarray]:
         """(distance (m,) m, building (m,) int) of 2-D ``points`` (m, 2) to the nearest footprint (0 inside).
 
-        With no buildings the distance is inf and the building -1.
+        With ``near`` (2,) and ``reach_m``, only the triangles whose bounding box
+        comes within ``reach_m`` of ``near`` are asked (points within r of
+        ``near`` get their exact distance wherever it is below ``reach_m - r``).
+        With no buildings (or none asked) the distance is inf and the building -1.
         """
         p = np.asarray(points, dtype=float).reshape(-1, 2)
         distance = np.full(len(p), math.inf)
         nearest = np.full(len(p), -1)
-        if not len(self.triangles) or not len(p):
+        asked = np.arange(len(self.triangles))
+        if near is not None and math.isfinite(reach_m):
+            gap = np.maximum(np.maximum(self._boxes[:, 0] - near, near - self._boxes[:, 1]), 0.0)
+            asked = np.flatnonzero(np.hypot(gap[:, 0], gap[:, 1]) <= reach_m)
+        if not len(asked) or not len(p):
             return distance, nearest
-        step = max(1, _CHUNK_ELEMENTS // len(self.triangles))
+        triangles = self.triangles[asked]
+        step = max(1, _CHUNK_ELEMENTS // len(triangles))
         for start in range(0, len(p), step):
             rows = slice(start, start + step)
-            d = _point_triangle_distance(p[rows], self.triangles)          # (m, n)
+            d = _point_triangle_distance(p[rows], triangles)               # (m, n)
             k = np.argmin(d, axis=1)
             distance[rows] = d[np.arange(len(k)), k]
-            nearest[rows] = self.owners[k]
+            nearest[rows] = self.owners[asked[k]]
         return distance, nearest
 
 
@@ -183,12 +190,15 @@ class SafeLanding:
         low, high = self.box[0, :2] + clear, self.box[1, :2] - clear
         reach = float(np.hypot(*(self.box[1, :2] - self.box[0, :2])))
         rings = np.arange(1, int(math.ceil(reach / _RING_STEP_M)) + 1) * _RING_STEP_M
-        for start in range(0, len(rings), _RINGS_PER_BATCH):
-            radii = rings[start:start + _RINGS_PER_BATCH]
+        start, count = 0, _FIRST_RINGS
+        while start < len(rings):
+            radii = rings[start:start + count]
+            start, count = start + count, 2 * count          # most spots are a few rings out: ask those first
             candidates = (here[:2] + radii[:, None, None] * self._directions[None]).reshape(-1, 2)   # (R D, 2)
             inside = np.all((candidates >= low) & (candidates <= high), axis=1)
             gap = np.full(len(candidates), -math.inf)
-            gap[inside] = self.footprints.distance(candidates[inside])[0]
+            # a triangle farther than the outer ring + the clear distance + 1 m changes no verdict nor choice nearby
+            gap[inside] = self.footprints.distance(candidates[inside], here[:2], radii[-1] + clear + 1.0)[0]
             ok = (gap >= clear).reshape(len(radii), _DIRECTIONS)
             rows = np.flatnonzero(ok.any(axis=1))
             if not len(rows):
@@ -209,19 +219,18 @@ def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 def _point_triangle_distance(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """(m, n) 2-D distance of ``points`` (m, 2) to the filled ``triangles`` (n, 3, 2): 0 inside or on them."""
-    p = points[:, None, :]                                          # (m, 1, 2)
-    corners = [triangles[None, :, k, :] for k in range(3)]          # 3 x (1, n, 2)
-    sides = []
+    px, py = points[:, 0:1], points[:, 1:2]                         # (m, 1)
     best = np.full((len(points), len(triangles)), math.inf)
+    positive = np.ones(best.shape, dtype=bool)
+    negative = np.ones(best.shape, dtype=bool)
     for k in range(3):
-        u, v = corners[k], corners[(k + 1) % 3]
-        edge = v - u
-        offset = p - u
-        sides.append(_cross(edge, offset))
-        length_sq = np.einsum("...d,...d->...", edge, edge)
-        along = np.clip(np.einsum("...d,...d->...", offset, edge) / length_sq, 0.0, 1.0)
-        gap = offset - along[..., None] * edge
-        np.minimum(best, np.sqrt(np.einsum("...d,...d->...", gap, gap)), out=best)
-    s = np.stack(sides)                                             # (3, m, n)
-    inside = np.all(s >= 0.0, axis=0) | np.all(s <= 0.0, axis=0)
-    return np.where(inside, 0.0, best)
+        u, v = triangles[:, k], triangles[:, (k + 1) % 3]          # (n, 2)
+        ex, ey = v[:, 0] - u[:, 0], v[:, 1] - u[:, 1]
+        ox, oy = px - u[:, 0], py - u[:, 1]                         # (m, n)
+        side = ex * oy - ey * ox
+        positive &= side >= 0.0
+        negative &= side <= 0.0
+        along = np.clip((ox * ex + oy * ey) / (ex * ex + ey * ey), 0.0, 1.0)
+        gx, gy = ox - along * ex, oy - along * ey
+        np.minimum(best, gx * gx + gy * gy, out=best)
+    return np.where(positive | negative, 0.0, np.sqrt(best))
