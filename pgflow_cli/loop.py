@@ -54,7 +54,7 @@ class State(IntEnum):
 
 
 STATE_NAMES: tuple[str, ...] = tuple(s.name.lower() for s in State)
-GUIDED_STATES: frozenset[str] = frozenset({"flying", "following"})
+GUIDED_STATES: frozenset[str] = frozenset({"flying", "following", "clearing"})
 
 # State codes as plain ints for the per-tick array compares (an IntEnum member lookup costs more than they do)
 _FLYING, _FOLLOWING, _CLEARING = int(State.FLYING), int(State.FOLLOWING), int(State.CLEARING)

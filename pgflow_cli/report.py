@@ -134,16 +134,30 @@ class Resimulation:
     drone: str | None
 
 
-def resimulate(flight: FlightLog, guidance: "GuidanceLaw") -> Resimulation:
+def resimulate(flight: FlightLog, guidance: "GuidanceLaw", down_after_s: float | None = None) -> Resimulation:
     """Feed every logged tick's poses and goals through ``guidance`` (in tick order).
 
-    Only rows where the drone was guided (flying, following) are compared;
-    hovering, landing and held drones were commanded zero on purpose.
+    Only rows where the drone was guided (flying, following, clearing) are
+    compared; hovering, landing and held drones were commanded zero on purpose.
+    ``down_after_s`` (the flight's ``fly.mocap_land_age_s + fly.lost_landing_s``):
+    a landing drone whose logged pose is older than this was presumed down, no
+    source for the others (the loop flew them with ``guidance.among``), so they
+    are recomputed so too.
     """
     worst, at, who, compared = 0.0, None, None, 0
     guided = np.isin(flight.states, _GUIDED_CODES)
+    down = np.zeros(flight.states.shape, dtype=bool)
+    if down_after_s is not None:
+        down = (flight.states == State.LANDING) & ~(flight.ages <= down_after_s)
     for k in range(len(flight.t)):
-        commands = np.asarray(guidance.commands(flight.positions[k], flight.goals[k]), dtype=float)
+        x, g = flight.positions[k], flight.goals[k]
+        if np.count_nonzero(down[k]):
+            keep = ~down[k]
+            commands = np.zeros_like(x)
+            if np.count_nonzero(keep):
+                commands[keep] = guidance.among(keep).commands(x[keep], g[keep])
+        else:
+            commands = np.asarray(guidance.commands(x, g), dtype=float)
         if not guided[k].any():
             continue
         difference = np.abs(commands - flight.commands[k]).max(axis=1)

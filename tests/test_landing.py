@@ -172,6 +172,13 @@ def test_sim_lands_a_drone_beside_the_roof_of_its_last_goal(scenario, tmp_path):
     speed = np.linalg.norm(flight.commands[clearing, 0], axis=1)
     assert speed.max() <= scenario.guidance.speed + 1e-9
     assert np.ptp(flight.positions[clearing, 0, 2]) < 0.15
+    # the clearing commands are the guidance's own: replay --resimulate recomputes them exactly
+    from pgflow_cli.guidance import Guidance
+    from pgflow_cli.report import resimulate
+
+    check = resimulate(flight, Guidance.from_scenario(scenario))
+    flying = np.count_nonzero(np.isin(flight.states, (State.FLYING, State.FOLLOWING)))
+    assert check.max_difference_mps == 0.0 and check.commands_compared == flying + len(clearing)
     # blue, already clear, came straight down (no offset)
     assert not [k for k in kinds if k[1] == ("blue",) and k[0].startswith("landing_")]
 
@@ -217,3 +224,10 @@ def test_guidance_among_some_drones_is_the_law_of_those_drones_alone(scenario):
     assert np.allclose(law.among(keep).commands(x[keep], g[keep]), alone.commands(x[keep], g[keep]), atol=1e-12)
     # and the dropped drone did push: with it, red's command differs
     assert not np.allclose(law.commands(x, g)[0], alone.commands(x[keep], g[keep])[0], atol=1e-3)
+
+
+def test_without_buildings_every_landing_is_straight_down_and_silent():
+    landing = SafeLanding(["a"], Footprints.from_meshes(()), np.array([0.3]),
+                          np.array([[-2.0, -2.0, -np.inf], [2.0, 2.0, 2.0]]), timeout_s=5.0)
+    clearing, events = landing.begin(0, 0.0, np.array([0]), np.array([[0.0, 0.0, 1.0]]), np.array([False]))
+    assert list(clearing) == [False] and events == []

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import itertools
 import signal
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +21,7 @@ from pgflow_cli.landing import Footprints
 from pgflow_cli.logs import read_events, read_log
 from pgflow_cli.loop import State
 from pgflow_cli.scenario import load_scenario
-from test_fly_e2e import TAKEOFF_S, fly, only_log, start_fly, state_codes, wait_until
+from test_fly_e2e import ROOT, TAKEOFF_S, fly, only_log, pgflow, start_fly, state_codes, wait_until
 
 # blocks of five: .100 and .105, then .114 (.110 to .113 are the shipped loopback twin's)
 _next_block = itertools.chain(iter(range(100, 110, 5)), iter(range(114, 119, 5)))
@@ -148,3 +149,7 @@ def test_a_lost_drone_presumed_down_no_longer_pushes_the_other_off_its_line(tmp_
     print(f"\n[lost drone] red lost at {np.round(lost_at, 2)}; blue's worst deviation near there "
           f"{deviation.max():.3f} m, top {p[:, 2].max():.2f} m")
     assert deviation.max() < 0.15, deviation.max()
+    # replay recomputes blue's commands as flown: without red once red was presumed down
+    replayed = subprocess.run(pgflow("replay", str(folder / "log.csv"), "--resimulate"), capture_output=True,
+                              text=True, timeout=120, cwd=ROOT)
+    assert "largest difference 0.000e+00 m/s" in replayed.stdout, replayed.stdout + replayed.stderr

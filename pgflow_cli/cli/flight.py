@@ -173,7 +173,9 @@ def replay(
         # a stored scenario this version cannot mesh or guide
         with exit_on(ValueError, f"{flight.folder / 'scenario.yaml'}: cannot rebuild the guidance: "):
             guidance = Guidance.from_scenario(scenario)
-        console.print(resimulation(resimulate_flight(flight, guidance)), highlight=False, soft_wrap=True)
+        presumed_down_s = scenario.fly.mocap_land_age_s + scenario.fly.lost_landing_s
+        console.print(resimulation(resimulate_flight(flight, guidance, presumed_down_s)), highlight=False,
+                      soft_wrap=True)
     if mcap is not None:
         _write_mcap(console, flight.folder, mcap)
     if live:
