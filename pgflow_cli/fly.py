@@ -368,6 +368,7 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
                              lost=lambda: mocap.lost_for(cfg.mocap_land_age_s + cfg.lost_landing_s),
                              # a pose this old cannot guide a drone off a building: it lands straight down
                              stale=lambda: mocap.lost_for(cfg.mocap_hold_age_s),
+                             land_followers=True,   # a follower done at a stopped target lands through the loop
                              recorder=recorder, clock=WallClock(),
                              on_tick=on_tick if dry_run else chain_ticks(deadman.beat, on_tick))
         with FlightInterrupts(sink, switch) as interrupts, nullcontext() if dry_run else deadman:
@@ -404,7 +405,7 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
                 raise
             finally:
                 if interrupts.count < 2 and not sink.emergency_sent:
-                    # a follower done at a stopped target ends its mission hovering: it is landed here too
+                    # whatever is still up when the loop ends (cut short, out of time) is landed here
                     sink.land(loop.missions.states != State.LANDED)
                 interrupts.join()
     wall_s = time.monotonic() - wall0

@@ -91,6 +91,10 @@ class Missions:
         ``fly.mocap_hold_age_s``): they land straight down, from wherever they
         are, even above a building (nothing can steer them off it blind).
         None (sim): every pose is fresh.
+    land_followers : bool
+        A follower done at a stopped target hovers ``hover_s`` and then lands
+        as a goal mission does, off any roof first (fly: every drone must come
+        down through the loop); False (sim): its mission ends hovering there.
 
     ``states`` (N,) State codes and ``goal_index`` (N,) are read by the
     loop; they change only through :meth:`update` and :meth:`land`.
@@ -99,7 +103,7 @@ class Missions:
     def __init__(self, names: Sequence[str], starts: np.ndarray, goals: Sequence[Sequence[Sequence[float]]],
                  follow: Sequence[str | None], targets: Mapping[str, TargetTrack], config: MissionConfig,
                  lost: Callable[[], np.ndarray] | None = None, landing: "SafeLanding | None" = None,
-                 stale: Callable[[], np.ndarray] | None = None):
+                 stale: Callable[[], np.ndarray] | None = None, land_followers: bool = False):
         self.names = tuple(names)
         n = len(self.names)
         self.config = config
@@ -130,6 +134,8 @@ class Missions:
         self._current = self._current_goals()                                   # (N, 3) follows goal_index
         self._arrival_sq = (config.arrival_radius_m * (1.0 + _ROUNDING)) ** 2     # m^2
         self._not_follower = ~self.is_follower
+        self._land_followers = bool(land_followers)
+        self._lands_after_hover = self._not_follower | (self.is_follower & self._land_followers)   # (N,)
         self._followers = np.flatnonzero(self.is_follower)                     # (F,) drone indices
         self._follower_targets = self._follow_index[self._followers]            # (F,) their target indices
         self._lost = lost
@@ -170,7 +176,7 @@ class Missions:
                 self._next_goals(tick, t, reached, events)
 
         if t >= self._next_landing_s:
-            land_now = (states == _HOVERING) & self._not_follower & (t >= self._hover_until)
+            land_now = (states == _HOVERING) & self._lands_after_hover & (t >= self._hover_until)
             for i in np.flatnonzero(land_now):
                 events.append(self._event(tick, t, "landing", i, "mission complete"))
             events += self._send_down(tick, t, land_now, positions)
@@ -205,6 +211,9 @@ class Missions:
             for i in np.flatnonzero(done):
                 events.append(self._event(tick, t, "follow_done", i, "target stopped, drone within follow radius"))
             states[done] = State.HOVERING
+            if self._land_followers and np.count_nonzero(done):
+                self._hover_until[done] = t + cfg.hover_s
+                self._next_landing_s = float(self._hover_until.min())
         clearing = states == _CLEARING
         if np.count_nonzero(clearing):
             goals[clearing] = self._landing.spots[clearing]
@@ -240,11 +249,12 @@ class Missions:
         return self._stale() if self._stale is not None else np.zeros(len(self.names), dtype=bool)
 
     def terminal(self) -> np.ndarray:
-        """(N,) True where a drone's mission is over: landed, a follower done at a stopped target, or lost landing."""
+        """(N,) True where a drone's mission is over: landed, lost landing, or (unless ``land_followers``) a
+        follower done at a stopped target."""
         over = self.states == _LANDED
         if self._lost is not None:
             over = over | ((self.states == _LANDING) & self._lost())
-        if not len(self._followers):
+        if not len(self._followers) or self._land_followers:
             return over
         return over | (self.is_follower & (self.states == _HOVERING))
 

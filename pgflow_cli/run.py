@@ -125,12 +125,12 @@ def viewed(log: FlightRecorder, view: FlightRecorder | None) -> FlightRecorder:
 
 def scenario_loop(setup: RunSetup, *, source: PoseSource, sink: CommandSink, monitors: Sequence[SafetyMonitor] = (),
                   clearance: "ClearanceFn | None" = None, lost: Callable[[], np.ndarray] | None = None,
-                  stale: Callable[[], np.ndarray] | None = None,
+                  stale: Callable[[], np.ndarray] | None = None, land_followers: bool = False,
                   recorder: FlightRecorder | None = None, clock: Clock | None = None,
                   on_tick: Callable[[float], None] | None = None) -> Loop:
     """The loop of ``setup``'s scenario: the one wiring ``sim`` and ``fly`` both run.
 
-    The scenario's :class:`~pgflow_cli.missions.Missions` (``lost`` and ``stale`` as there; its landings
+    The scenario's :class:`~pgflow_cli.missions.Missions` (``lost``, ``stale``, ``land_followers`` as there; its landings
     move off the buildings' footprints first, :class:`~pgflow_cli.landing.SafeLanding`),
     its :class:`~pgflow_cli.contacts.ContactMonitor` (collisions, geofence
     breaches), its :class:`~pgflow_cli.missions.TargetGuard` (followers hold
@@ -151,7 +151,8 @@ def scenario_loop(setup: RunSetup, *, source: PoseSource, sink: CommandSink, mon
                           np.array([d.radius for d in scenario.drones]) + scenario.fly.landing_margin_m, fence,
                           scenario.fly.landing_offset_s)
     missions = Missions(names, starts, [d.goals or () for d in scenario.drones], [d.follow for d in scenario.drones],
-                        setup.targets, setup.mission, lost=lost, landing=landing, stale=stale)
+                        setup.targets, setup.mission, lost=lost, landing=landing, stale=stale,
+                        land_followers=land_followers)
     near = setup.clearance
     contact = ContactMonitor(names, np.array([d.radius for d in scenario.drones]),
                              np.array(scenario.arena.bounds, dtype=float), near if clearance is None else clearance,

@@ -231,3 +231,27 @@ def test_without_buildings_every_landing_is_straight_down_and_silent():
                           np.array([[-2.0, -2.0, -np.inf], [2.0, 2.0, 2.0]]), timeout_s=5.0)
     clearing, events = landing.begin(0, 0.0, np.array([0]), np.array([[0.0, 0.0, 1.0]]), np.array([False]))
     assert list(clearing) == [False] and events == []
+
+
+def test_fly_lands_a_follower_done_at_a_stopped_target_through_the_missions(footprints):
+    from pgflow_cli.missions import WaypointPath
+
+    box = np.array([[-2.7, -2.7, -np.inf], [2.7, 2.7, 2.2]])
+    stopped = WaypointPath(np.array([[0.1, 0.0, 1.6]]), 0.3, loop=False)     # a target at rest above the roof
+    here = np.array([[0.0, 0.0, 1.2]])
+
+    def missions(land_followers):
+        landing = SafeLanding(["f"], footprints, np.array([0.3]), box, timeout_s=5.0)
+        return Missions(["f"], here, [()], ["wand"], {"wand": stopped}, MissionConfig(hover_s=0.5),
+                        landing=landing, land_followers=land_followers)
+
+    sim = missions(False)                   # sim: its mission ends hovering there
+    _, events = sim.update(0, 0.0, here)
+    assert [e.kind for e in events] == ["follow_done"] and sim.terminal()[0]
+    flown = missions(True)                  # fly: it hovers hover_s, then lands off the roof like a goal mission
+    flown.update(0, 0.0, here)
+    assert flown.states[0] == State.HOVERING and not flown.terminal()[0]
+    flown.update(19, 0.475, here)
+    assert flown.states[0] == State.HOVERING
+    _, events = flown.update(20, 0.5, here)
+    assert [e.kind for e in events] == ["landing", "landing_offset"] and flown.states[0] == State.CLEARING

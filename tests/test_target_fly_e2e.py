@@ -157,7 +157,8 @@ def test_preflight_refuses_an_untracked_target_in_one_line_naming_it(tmp_path):
 
 
 def test_a_follower_done_at_a_stopped_target_is_landed_when_the_flight_ends(tmp_path):
-    """Its mission ends hovering (follow_done), which ends the loop: fly lands it, never leaves it up."""
+    """Done at the stopped target (follow_done), it hovers and then lands through the loop, as a goal mission
+    does (so off any roof first): fly never leaves it up."""
     ips = addresses()
     path = carried_scenario(tmp_path, ips, duration_s=30,
                             wand="{name: wand, kind: waypoints, points: [[-2, -0.5, 1], [-1.5, -0.5, 1]], speed: 0.3}")
@@ -166,4 +167,5 @@ def test_a_follower_done_at_a_stopped_target_is_landed_when_the_flight_ends(tmp_
     folder = only_log(tmp_path / "logs")
     kinds = [e.kind for e in read_events(folder)]
     assert "follow_done" in kinds and "land_all" not in kinds       # done long before its 30 s
-    assert read_log(folder).states[-1, 0] == State.HOVERING and received["land"] == 1
+    assert kinds.index("follow_done") < kinds.index("landing") < kinds.index("landed")
+    assert read_log(folder).states[-1, 0] == State.LANDED and received["land"] == 1
