@@ -1,7 +1,9 @@
 """Safe landings in a rehearsed flight (issue 13 items 5 and 6): `pgflow fly` against a virtual arena.
 
-Red crosses a low hexagonal roof (0.5 m) at 1 m; a Ctrl-C while it is above the roof must move it off and
-land it beside it, and a mocap loss above the roof lands it straight down (it cannot be guided blind).
+The shipped loopback twin's drones cross over its 1.4 m hexagon head-on; a Ctrl-C while both are above
+the roof must move them off and land them beside it (the issue: both landed on it, collision_building).
+Red heads for the middle of a low hexagonal roof (0.5 m): a mocap loss there lands it straight down (it
+cannot be guided blind).
 A lost drone presumed down no longer repels the others from the air: blue flies over red's last pose.
 Loopback addresses of this file's own: 127.0.0.100 to .109 and .114 to .118.
 """
@@ -9,6 +11,7 @@ Loopback addresses of this file's own: 127.0.0.100 to .109 and .114 to .118.
 from __future__ import annotations
 
 import itertools
+import re
 import signal
 import subprocess
 from pathlib import Path
@@ -21,7 +24,7 @@ from pgflow_cli.landing import Footprints
 from pgflow_cli.logs import read_events, read_log
 from pgflow_cli.loop import State
 from pgflow_cli.scenario import load_scenario
-from test_fly_e2e import ROOT, TAKEOFF_S, fly, only_log, pgflow, start_fly, state_codes, wait_until
+from test_fly_e2e import ROOT, TAKEOFF_S, TWIN, fly, only_log, pgflow, start_fly, state_codes, wait_until
 
 # blocks of five: .100 and .105, then .114 (.110 to .113 are the shipped loopback twin's)
 _next_block = itertools.chain(iter(range(100, 110, 5)), iter(range(114, 119, 5)))
@@ -57,47 +60,65 @@ def footprint_gap(path: Path, xy: np.ndarray) -> float:
     return float(Footprints.from_meshes(scene_meshes(load_scenario(path))).distance(np.asarray(xy)[:2])[0][0])
 
 
-def test_sigint_above_the_roof_moves_off_and_lands_beside_it(tmp_path):
+def twin(tmp_path: Path, ips: dict[str, str]) -> Path:
+    """The shipped loopback twin of the paper's first flight on this file's own addresses."""
+    text = TWIN.read_text()
+    for key, field in (("server", "server"), ("local", "local")):
+        text = re.sub(rf"{field}: [0-9.]+", f"{field}: {ips[key]}", text, count=1)
+    for name in ("red", "blue"):
+        text = re.sub(rf"(name: {name},.*tello: {{ip: )[0-9.]+", rf"\g<1>{ips[name]}", text)
+    path = tmp_path / "twin.yaml"
+    path.write_text(text)
+    return path
+
+
+def test_sigint_with_both_drones_above_the_hexagon_lands_them_beside_it(tmp_path):
+    # the issue's case: the twin's drones cross over the 1.4 m hexagon head-on (at 1.85 m), Ctrl-C then
     ips = addresses()
-    path = scenario(tmp_path, ips, red="start: [-2, 0, 1], goals: [[2, 0, 1]]",
-                    blue="start: [-2, -2.2, 1], goals: [[2, -2.2, 1]]")
+    path = twin(tmp_path, ips)
     loaded = load_scenario(path)
+    assert [d.tello.ip for d in loaded.drones] == [ips["red"], ips["blue"]]
+    assert (loaded.arena.mocap.server, loaded.arena.mocap.local) == (ips["server"], ips["local"])
+    footprints = Footprints.from_meshes(scene_meshes(loaded))
     clear = loaded.drones[0].radius + loaded.fly.landing_margin_m
+
+    def gap(point) -> float:
+        return float(footprints.distance(np.asarray(point)[:2])[0][0])
+
     with VirtualArena(loaded, takeoff_s=TAKEOFF_S) as arena:
         process = start_fly(path, tmp_path / "logs")
         try:
-            red = arena.fakes["red"]
-            over = wait_until(lambda: red.mode == "flying" and np.hypot(*red.pose()[0][:2]) < 0.3, 30.0, 0.005)
-            at_signal = red.pose()[0]
+            poses = lambda: {name: fake.pose()[0] for name, fake in arena.fakes.items()}   # noqa: E731
+            over = wait_until(lambda: all(gap(p) == 0.0 and p[2] > 1.45 for p in poses().values()), 40.0, 0.005)
+            at_signal = poses()
             process.send_signal(signal.SIGINT)
-            out, err = process.communicate(timeout=30)
+            out, err = process.communicate(timeout=40)
         finally:
             process.kill()
         assert wait_until(lambda: set(arena.modes().values()) == {"landed"}, 5.0), arena.modes()
-        landed_at = red.pose()[0]
+        landed_at = poses()
         received = {name: fake.received() for name, fake in arena.fakes.items()}
-    assert over, "red never flew above the roof"
+    assert over, f"the drones were never both above the roof: {at_signal}"
     assert process.returncode == 1, out + err          # cut short by the operator: goals not reached
     folder = only_log(tmp_path / "logs")
     events = read_events(folder)
     kinds = [(e.kind, e.drones) for e in events]
-    assert not [k for k in kinds if k[0].startswith("collision")], kinds
-    offset = [e for e in events if e.kind == "landing_offset"]
-    assert [e.drones for e in offset] == [("red",)] and "above building hex" in offset[0].detail
-    assert ("landing_clear", ("red",)) in kinds
-    # it was above the roof when told, and came down beside it, clear of it by its radius and the margin
-    assert footprint_gap(path, at_signal) == 0.0
-    assert footprint_gap(path, landed_at) >= clear - 0.05, landed_at
+    assert not [k for k in kinds if k[0].startswith(("collision", "geofence"))], kinds
+    offsets = {e.drones: e.detail for e in events if e.kind == "landing_offset"}
+    assert set(offsets) == {("red",), ("blue",)} and all("above building hex" in d for d in offsets.values())
+    assert {k for k in kinds if k[0] == "landing_clear"} == {("landing_clear", ("red",)), ("landing_clear", ("blue",))}
+    # they came down beside the roof, clear of it by their radius and the margin (less the fake's 5 cm drift)
+    assert all(gap(p) >= clear - 0.05 for p in landed_at.values()), landed_at
     flight = read_log(folder)
-    states = state_codes(flight, "red")
-    first_landing = int(np.argmax(states == State.LANDING))
-    assert State.CLEARING in states[:first_landing]
-    assert footprint_gap(path, flight.positions[first_landing, 0]) >= clear
-    # one land each, sent by the loop (red's once it was clear), no emergency
+    for i, name in enumerate(flight.setup.names):
+        states = state_codes(flight, name)
+        first_landing = int(np.argmax(states == State.LANDING))
+        assert State.CLEARING in states[:first_landing] and gap(flight.positions[first_landing, i]) >= clear
+    # one land each, sent by the loop once each was clear, no emergency
     assert all(r["land"] == 1 and "emergency" not in r for r in received.values()), received
-    print(f"\n[sigint above the roof] signal at {np.round(at_signal, 2)}, landed at {np.round(landed_at, 2)}, "
-          f"{footprint_gap(path, landed_at):.3f} m off the footprint (clear {clear:.2f} m), "
-          f"{np.count_nonzero(states == State.CLEARING)} ticks moving off")
+    print("\n[sigint above the hexagon] " + "; ".join(
+        f"{name} from {np.round(at_signal[name], 2)} landed {gap(landed_at[name]):.3f} m off the footprint"
+        for name in landed_at) + f" (clear {clear:.2f} m)")
 
 
 def test_mocap_lost_above_the_roof_lands_straight_down_and_says_so(tmp_path):
