@@ -49,7 +49,7 @@ GOAL_RADIUS_M = 0.05
 #: event kinds logged as errors (a prefix) and as warnings (a suffix or the whole kind); the rest are info
 ERROR_KINDS = ("collision", "geofence_breach", "geofence_land", "mocap_lost", "aborted", "emergency",
                "guidance_invalid", "takeoff_failed")
-WARNING_KINDS = ("_alarm", "_hold", "mocap_stale", "overrun", "stalled", "land_all")
+WARNING_KINDS = ("_alarm", "_hold", "mocap_stale", "overrun", "stalled", "land_all", "landing_unguided")
 
 #: the JSON Schema of a drone's metrics channel (numbers may be null: JSON has no infinity)
 METRICS_SCHEMA = {
