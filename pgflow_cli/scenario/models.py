@@ -134,8 +134,8 @@ class GuidanceConfig(_Model):
     panel_size: Length = Field(0.25, description="target edge length of building panels, m")
     flow_panel_size: Literal["auto"] | Length | None = Field(
         "auto", description="target edge length of the panels of the grown bodies guidance solves for, m; auto: each grown body's "
-                            "own (two panels across its thinnest wall, narrowest opening or tightest radius, at most 0.2 m, the scene "
-                            "coarsened to about 2200 panels); null: panel_size. The set-up and each step cost grow with their count")
+                            "own (two panels across its thinnest wall, narrowest opening or tightest radius, at most 0.2 m, a crowded scene "
+                            "coarsened towards about 2200 panels but never past panel_size); null: panel_size. The set-up and each step cost grow with their count")
     freestream: Point = Field((0.0, 0.0, 0.0), description="uniform onset flow, m/s")
     ground: Flag = Field(True, description="treat z = 0 as a wall (method of images)")
     target_strength: PositiveFloat = Field(1.0, description="scale of the goal sink strength d^3 (paper Eq. 7)")
