@@ -314,7 +314,8 @@ def run_fly(scenario: "Scenario", client: "NatNetClient", fleet: "TelloFleet | N
 
     ``duration_s`` (default ``fly.duration_s``) is the flight time after which
     every drone is landed; the loop then watches them down for up to
-    ``fly.landing_offset_s + fly.lost_landing_s`` more (moving off a roof first, then down).  However the loop ends, every drone not down is
+    ``fly.landing_offset_s + fly.lost_landing_s`` more (moving off a roof
+    first, then down).  However the loop ends, every drone not down is
     sent ``land`` (never blocking).  With ``dry_run`` the loop runs on live
     mocap without take-off, rc or land.  Exceptions other than an emergency stop
     propagate, after landing every drone.  A live view gets every event as it is

@@ -130,16 +130,16 @@ def scenario_loop(setup: RunSetup, *, source: PoseSource, sink: CommandSink, mon
                   on_tick: Callable[[float], None] | None = None) -> Loop:
     """The loop of ``setup``'s scenario: the one wiring ``sim`` and ``fly`` both run.
 
-    The scenario's :class:`~pgflow_cli.missions.Missions` (``lost``, ``stale``, ``land_followers`` as there; its landings
-    move off the buildings' footprints first, :class:`~pgflow_cli.landing.SafeLanding`),
-    its :class:`~pgflow_cli.contacts.ContactMonitor` (collisions, geofence
+    The scenario's :class:`~pgflow_cli.missions.Missions` (``lost``, ``stale``,
+    ``land_followers`` as there; its landings move off the buildings'
+    footprints first, :class:`~pgflow_cli.landing.SafeLanding`), its
+    :class:`~pgflow_cli.contacts.ContactMonitor` (collisions, geofence
     breaches), its :class:`~pgflow_cli.missions.TargetGuard` (followers hold
     while their target is outside fly's geofence or inside a grown body) and
     its :class:`~pgflow_cli.stalls.StallWatch` (``stalled`` events) are built
     here and run first, ``monitors`` (fly's mocap watchdogs, geofence response,
     Ctrl-C ...) after them.  The contact monitor skips the ticks that
-    ``setup.clearance``'s cheap
-    lower bound shows are far from every building, and asks ``clearance``
+    ``setup.clearance``'s cheap lower bound shows are far from every building, and asks ``clearance``
     (default ``setup.clearance``; the same values through a memo that fly's
     monitors share) on the others.
     """

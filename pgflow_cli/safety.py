@@ -23,7 +23,7 @@ condition begins or ends, never every tick):
   still out after ``hold_s``;
 * :class:`ProximityAlarm` -- separation and clearance alarms (events only);
 * :class:`LandSwitch` -- lands everyone on request (Ctrl-C, from any thread)
-  or when the flight time is over;
+  or when the flight time is over.
 
 Drones that are landing or landed are left alone by every monitor: the land
 manoeuvre is the drone's own.  :class:`FlightInterrupts` turns Ctrl-C into
@@ -235,8 +235,11 @@ class TargetWatchdog:
         self.ages = ages
         self.hold_age_s, self.land_age_s = float(hold_age_s), float(land_age_s)
         self._stale = np.zeros(len(self.targets), dtype=bool)
+        self._idle = SafetyResponse(np.zeros(len(self.names), dtype=np.int8))
 
     def check(self, view: TickView) -> SafetyResponse:
+        if not self.targets:            # the common flight: no carried target, nothing to do at 40 Hz
+            return self._idle
         ages = np.asarray(self.ages(), dtype=float)
         crew = self.followers & airborne(view.states)                             # (T, N) the followers still up
         stale, lost = stale_stages(ages, crew.any(axis=1), self.hold_age_s, self.land_age_s)

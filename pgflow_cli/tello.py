@@ -270,13 +270,14 @@ class TelloFleet:
                 sent = time.monotonic()
                 while time.monotonic() < sent + timing.takeoff_timeout_s:
                     reply = self._pop_reply(m)
-                    if reply is not None and (reply.lower() == "ok" or self._up(m)):
+                    height = self._height_cm(m)
+                    if reply is not None and (reply.lower() == "ok" or height >= timing.airborne_cm):
                         return
                     if reply is not None:
                         raise _BadReply(f"replied {reply!r}")
-                    if self._up(m, still=True):
+                    if self._hovering(m):
                         return
-                    if time.monotonic() - sent > timing.takeoff_climb_s and not self._up(m, climbing=True):
+                    if time.monotonic() - sent > timing.takeoff_climb_s and not height >= CLIMB_CM:
                         log.info("%s (%s): still on the floor %.1f s after takeoff (try %d of %d)",
                                  m.name, m.link.ip, timing.takeoff_climb_s, attempt + 1, timing.takeoff_tries)
                         break
@@ -353,7 +354,7 @@ class TelloFleet:
                 if now - self._land_sent_at[i] < self.timing.land_resend_s:
                     continue
                 height = self._height_cm(self._members[i])
-                if height is not None and (height < LANDED_CM or height < self._land_height[i] - 5.0):
+                if height < LANDED_CM or height < self._land_height[i] - 5.0:     # False for NaN
                     self._land_height[i] = height                       # coming down: compare with here next
                     self._land_sent_at[i] = now
                     continue
@@ -407,27 +408,20 @@ class TelloFleet:
         """``land`` to member ``i`` (send lock held), noting when and from what height."""
         height = self._height_cm(self._members[i])
         self._land_sent_at[i], self._land_sends[i] = now, self._land_sends[i] + 1
-        self._land_height[i] = math.inf if height is None else height
+        self._land_height[i] = math.inf if math.isnan(height) else height
         self._sends[self._members[i].name]["land"] += 1
         self._send(self._members[i], "land")
 
     @staticmethod
-    def _height_cm(m: _Member) -> float | None:
-        """The drone's height above its take-off point by its latest state packet, cm (None before any)."""
+    def _height_cm(m: _Member) -> float:
+        """The drone's height above its take-off point by its latest state packet, cm (NaN before any, or not finite)."""
         value = m.udp["state"].get("h")
-        return float(value) if isinstance(value, (int, float)) and math.isfinite(value) else None
+        return float(value) if isinstance(value, (int, float)) and math.isfinite(value) else math.nan
 
-    def _up(self, m: _Member, *, still: bool = False, climbing: bool = False) -> bool:
-        """By the state stream: up (``airborne_cm`` or higher), and also ``still`` (no vertical speed), or only
-        ``climbing`` (off the floor by CLIMB_CM)."""
-        height = self._height_cm(m)
-        if height is None:
-            return False
-        if climbing:
-            return height >= CLIMB_CM
+    def _hovering(self, m: _Member) -> bool:
+        """By the state stream: up (``airborne_cm`` or higher) and still (no vertical speed)."""
         speed = m.udp["state"].get("vgz")
-        return height >= self.timing.airborne_cm and (not still or (isinstance(speed, (int, float))
-                                                                    and abs(speed) <= 1))
+        return self._height_cm(m) >= self.timing.airborne_cm and isinstance(speed, (int, float)) and abs(speed) <= 1
 
     def _send(self, m: _Member, command: str) -> None:
         try:

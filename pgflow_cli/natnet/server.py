@@ -15,8 +15,8 @@ from .decode import decode_header, decode_message
 from .encode import (encode_echo_response, encode_frame_of_data, encode_model_definitions, encode_request,
                      encode_server_info, encoder_version)
 from .messages import (DEFAULT_COMMAND_PORT, DEFAULT_DATA_PORT, DEFAULT_MULTICAST_GROUP, FRAME_IS_RECORDING,
-                       RIGID_BODY_TRACKING_VALID, FrameOfData, MessageId, ModelDefinitions, NatNetDecodeError, NatNetVersion, RigidBody,
-                       RigidBodyDescription, ServerInfo)
+                       RIGID_BODY_TRACKING_VALID, FrameOfData, MessageId, ModelDefinitions, NatNetDecodeError,
+                       NatNetVersion, RigidBody, RigidBodyDescription, ServerInfo)
 from .udp import (DECODE_ERROR_LOG_EVERY, JOIN_TIMEOUT_S, MAX_DATAGRAM, POLL_S, describe_stream, send_datagram,
                   udp_socket)
 

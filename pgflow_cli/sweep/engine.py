@@ -106,8 +106,8 @@ def fly_run(spec: RunSpec, out: Path, cache: SceneCache) -> dict:
         return refusal_row(spec, reason, time.perf_counter() - started)
     run = run_sim(scene.scenario, scene.meshes, duration_s=spec.duration_s, seed=spec.seed, out_dir=folder,
                   command_line=f"pgflow sweep (cell {spec.cell}, run {spec.run})", guidance=guidance)
-    report = flight_report(read_log(run.folder), read_meshes(run.folder))
     events = read_events(run.folder)
+    report = flight_report(read_log(run.folder), read_meshes(run.folder), events)
     return row_of(spec, report, events, run.folder.relative_to(out).as_posix(), time.perf_counter() - started)
 
 
