@@ -7,11 +7,11 @@ import pytest
 
 import pgflow_cli.flow
 from pgflow_cli.bench import angle_deg, bench_scene
-from pgflow_cli.flow import PanelSolver, Panels
+from pgflow_cli.flow import FAR_FIELD_FACTOR, QUADRATURE_FACTOR, HierarchicalSolver, PanelSolver, Panels
 from pgflow_cli.flow import compiled, jit
-from pgflow_cli.flow.batched import COMPILED_ROWS, CompressedInverse, PanelField, PointInfluence, panel_blocks
+from pgflow_cli.flow.batched import COMPILED_ROWS, PanelField, PointInfluence
 from pgflow_cli.flow.jit import compiled_kernels
-from pgflow_cli.flow.kernel import exact_kernel
+from pgflow_cli.flow.kernel import exact_kernel, panel_normal_influence
 from pgflow_cli.guidance import Guidance, Onsets, command_velocity, stall_terms
 from pgflow_cli.scenario import GuidanceConfig
 
@@ -143,17 +143,39 @@ def test_right_hand_sides_are_the_point_influences(monkeypatch, scene, solver, m
     assert np.abs(got - expected).max() <= 1e-4 * np.abs(expected).max()
 
 
-def test_compressed_apply_is_the_block_products(monkeypatch, solver):
-    dense = solver.inverse_transpose()
-    inverse = CompressedInverse(dense, panel_blocks(solver.triangles))
-    rhs = np.random.default_rng(4).normal(size=(3, len(solver))).astype(np.float32)
+def test_compressed_apply_is_the_hierarchical_program(monkeypatch, scene):
+    tree = HierarchicalSolver(scene.triangles, ground=True, leaf=128)
+    inverse = tree.inverse()
+    rhs = np.random.default_rng(4).normal(size=(3, len(tree))).astype(np.float32)
     expected = _numpy(monkeypatch, lambda: inverse.apply(rhs))
     got = inverse.apply(rhs)
     assert np.abs(got - expected).max() <= 1e-6 * np.abs(expected).max()
     with pytest.raises(ValueError, match="rhs"):
         inverse.apply(rhs[:, :-1])
-    exact = (rhs.astype(float) @ dense[np.ix_(inverse.order, inverse.order)])
+    exact = tree.solve_rhs(rhs[:, np.argsort(tree.order)].astype(float))[:, tree.order]
     assert np.abs(got - exact).max() <= 1e-5 * np.abs(exact).max()
+
+
+def test_normal_influence_is_the_influence_matrix(solver):
+    panels = solver.panels
+    for sources in (panels, panels.mirrored()):
+        expected = panel_normal_influence(panels, sources, FAR_FIELD_FACTOR)
+        got = np.full_like(expected, 1.0)
+        span = np.array([0, len(panels)], dtype=np.int64)
+        arguments = (span, span, np.ascontiguousarray(panels.centroids.T), np.ascontiguousarray(panels.normals.T),
+                     sources.gauss_layout, FAR_FIELD_FACTOR ** 2, QUADRATURE_FACTOR ** 2)
+        compiled.normal_influence(*arguments, True, got, *sources.layout)            # added to the ones
+        got -= 1.0
+        # a pair on a tier boundary (regular meshes have many at exactly 3 radii) may take either rule
+        ratio = np.linalg.norm(panels.centroids[:, None] - sources.centroids[None], axis=2) / sources.radii
+        apart = (np.abs(ratio - QUADRATURE_FACTOR) > 1e-6) & (np.abs(ratio - FAR_FIELD_FACTOR) > 1e-6)
+        assert np.count_nonzero(~apart) < 0.02 * got.size
+        np.testing.assert_allclose(got[apart], expected[apart], rtol=1e-8, atol=1e-12)
+        rows = np.array([5, 40], dtype=np.int64)                                     # a block of it, set
+        columns = np.array([100, 160], dtype=np.int64)
+        block = np.empty((35, 60))
+        compiled.normal_influence(rows, columns, *arguments[2:], False, block, *sources.layout)
+        np.testing.assert_allclose(block, got[5:40, 100:160], rtol=1e-12, atol=1e-15)
 
 
 @pytest.mark.parametrize("ground", [True, False])

@@ -7,7 +7,7 @@ import pytest
 
 from pgflow_cli.bench import ReferenceGuidance, angle_deg, bench_scene
 from pgflow_cli.flow import PanelSolver, Panels, induced_velocity, point_source_normal_influence
-from pgflow_cli.flow.batched import CompressedInverse, PanelField, PointInfluence, body_labels, panel_blocks
+from pgflow_cli.flow.batched import PanelField, PointInfluence, body_labels
 from pgflow_cli.guidance import Guidance
 from pgflow_cli.scenario import GuidanceConfig
 
@@ -32,34 +32,13 @@ def three_buildings():
 
 # ------------------------------------------------------------------ pieces
 
-def test_body_labels_and_blocks_follow_the_buildings(three_buildings):
+def test_body_labels_follow_the_buildings(three_buildings):
     triangles = three_buildings.triangles
     labels = body_labels(triangles)
     assert labels.max() + 1 == 3
     corners = [triangles[labels == b].reshape(-1, 3)[:, :2] for b in range(3)]
     centres = np.array([(c.min(axis=0) + c.max(axis=0)) / 2 for c in corners])     # symmetric shapes
     np.testing.assert_allclose(np.sort(centres, axis=0), np.sort(three_buildings.centers, axis=0), atol=1e-9)
-    blocks = panel_blocks(triangles, leaf=128)
-    np.testing.assert_array_equal(np.sort(np.concatenate(blocks)), np.arange(len(triangles)))
-    assert max(len(b) for b in blocks) <= 128
-    assert all(len(np.unique(labels[b])) == 1 for b in blocks)      # no block straddles two buildings
-    # a triangle soup (no shared vertices) is pooled, not split into one block per triangle
-    soup = triangles + np.random.default_rng(0).normal(scale=1e-9, size=triangles.shape)
-    assert len(panel_blocks(soup, leaf=128)) <= 2 * len(triangles) // 128 + 1
-
-
-def test_compressed_inverse_applies_the_dense_inverse(three_buildings):
-    solver = PanelSolver(three_buildings.triangles, ground=True)
-    dense = solver.inverse_transpose()
-    compressed = CompressedInverse(dense, panel_blocks(solver.triangles))
-    rhs = np.random.default_rng(2).normal(size=(7, len(solver)))
-    order = compressed.order
-    got = compressed.apply(rhs[:, order].astype(np.float32))
-    expected = (rhs @ dense)[:, order]
-    error = np.abs(got - expected).max() / np.abs(expected).max()
-    log.info("compressed A^-T: %.0f %% stored, relative error %.1e", 100 * compressed.stored / dense.size, error)
-    assert error <= 2e-6                                 # float32 products and 1e-6 truncation
-    assert compressed.stored <= 0.5 * dense.size         # measured 0.40: mostly the three diagonal blocks
 
 
 def test_point_influence_is_the_normal_velocity_of_unit_sources(three_buildings):

@@ -1,42 +1,118 @@
-"""The faster set-up against the dense path and the analytic sphere flow.
+"""The set-up without a dense matrix (flow.hierarchical) against the dense path and the analytic sphere flow.
 
-The compressed inverse (randomized range finder whose sample doubles, no
-full SVD) must apply A^-T as the dense inverse does to its truncation
-(flow.batched.COMPRESSION_TOLERANCE, relative to the largest singular value),
-and the coupled response built on it must give the analytic flow past a sphere.
+The tree factorization must solve as the dense LU does to its truncation
+(flow.hierarchical.TOLERANCE), on one body (a sphere, split only by
+bisection) and on several with the ground (split between bodies first); its
+float32 per-step form must apply the same inverse (its compiled twins are
+tests/test_compiled.py's); and it must never hold
+anything of the size of the dense matrix.
 """
+
+import tracemalloc
 
 import numpy as np
 import pytest
 import trimesh
 
-from pgflow_cli.flow import PanelSolver
-from pgflow_cli.flow.batched import COMPRESSION_TOLERANCE, SINGLE, CompressedInverse, panel_blocks
+from pgflow_cli.bench import bench_scene
+from pgflow_cli.flow import HierarchicalSolver, PanelSolver
+from pgflow_cli.flow.batched import body_labels
+from pgflow_cli.flow.hierarchical import TOLERANCE, panel_tree
 from pgflow_cli.guidance.responses import CoupledResponse
 from pgflow_cli.scenario.models import GuidanceConfig
 
 
 @pytest.fixture(scope="module")
 def sphere():
-    return trimesh.creation.icosphere(subdivisions=3)         # 1280 faces: four blocks of 320 panels
+    return trimesh.creation.icosphere(subdivisions=3)         # 1280 faces: one body, four leaves
 
 
-def test_the_compressed_inverse_applies_a_inverse_as_the_dense_one_does(sphere):
-    solver = PanelSolver(sphere.triangles)
-    inverse_t = solver.inverse_transpose()
-    blocks = panel_blocks(solver.triangles)
-    assert len(blocks) >= 4
-    compressed = CompressedInverse(inverse_t, blocks)
-    order = compressed.order
-    rhs = np.random.default_rng(3).normal(size=(8, len(solver)))
-    dense = (rhs @ inverse_t)[:, order]
-    fast = compressed.apply(rhs[:, order].astype(SINGLE)).astype(float)
-    # the quarters of a sphere couple at ranks 18 to 61, past the first sample of 32 columns: only a
-    # sample that grew holds more than 32 per off-diagonal block in all (measured: 565 in 12 blocks)
-    off_diagonal = len(blocks) * (len(blocks) - 1)
-    assert compressed.stored < 0.6 * len(solver) ** 2 and compressed.rank > 32 * off_diagonal
-    scale = np.linalg.norm(rhs, axis=1) * np.linalg.norm(inverse_t, 2)
-    assert (np.linalg.norm(fast - dense, axis=1) / scale).max() < 10 * COMPRESSION_TOLERANCE   # float32 and truncation
+@pytest.fixture(scope="module")
+def three_buildings():
+    return bench_scene(3, 2, seed=5).triangles
+
+
+def _relative(got: np.ndarray, expected: np.ndarray) -> float:
+    return float(np.linalg.norm(got - expected) / np.linalg.norm(expected))
+
+
+@pytest.mark.parametrize("case", ["sphere", "buildings"])
+def test_the_tree_solves_as_the_dense_lu_does(case, sphere, three_buildings):
+    triangles, ground = (sphere.triangles, False) if case == "sphere" else (three_buildings, True)
+    dense = PanelSolver(triangles, ground=ground)
+    tree = HierarchicalSolver(triangles, ground=ground, leaf=128)
+    assert len(tree) == len(dense) and tree.dropped == dense.dropped
+    assert len(tree.ranks) >= 4                                          # bodies split, and split again
+    # every coupling really is of low rank: under half its smaller side (a one-factor block would be all of it)
+    assert max(max(r) for r in tree.ranks) < 128
+    rhs = np.random.default_rng(3).normal(size=(6, len(dense)))
+    # truncation, plus the assembly's tier boundaries (a pair at exactly 3 panel radii may take either rule)
+    assert _relative(tree.solve_rhs(rhs), dense.solve_rhs(rhs)) < 20 * TOLERANCE
+    uniform = np.zeros((len(dense), 3))
+    uniform[:, 0] = 1.0
+    assert _relative(tree.solve(uniform), dense.solve(uniform)) < 20 * TOLERANCE
+
+
+def test_the_float32_program_applies_the_same_inverse(monkeypatch, three_buildings):
+    tree = HierarchicalSolver(three_buildings, ground=True, leaf=256)
+    rhs = np.random.default_rng(4).normal(size=(24, len(tree)))
+    expected = tree.solve_rhs(rhs)[:, tree.order]
+    inverse = tree.inverse(release=True)
+    with pytest.raises(RuntimeError, match="released"):
+        tree.solve_rhs(rhs)
+    rows = rhs[:, tree.order].astype(np.float32)
+    many = inverse.apply(rows)                                           # 24 rows: the numpy program
+    assert many.dtype == np.float32 and _relative(many, expected) < 1e-5
+    few = inverse.apply(rows[:3])                                        # 3 rows: compiled where numba is
+    assert _relative(few, expected[:3]) < 1e-5
+    with monkeypatch.context() as patch:
+        patch.setenv("PGFLOW_JIT", "off")
+        np.testing.assert_allclose(inverse.apply(rows[:3]), few, rtol=0, atol=1e-5 * np.abs(few).max())
+    with pytest.raises(ValueError, match="rhs"):
+        inverse.apply(rows[:, :-1])
+    assert inverse.stored < 0.6 * len(tree) ** 2
+
+
+def test_the_tree_keeps_bodies_whole_until_they_are_alone(three_buildings):
+    labels = body_labels(three_buildings)
+    order, root = panel_tree(three_buildings.mean(axis=1), labels, leaf=64)
+    np.testing.assert_array_equal(np.sort(order), np.arange(len(three_buildings)))
+    pending, leaves = [root], []
+    while pending:
+        node = pending.pop()
+        bodies = np.unique(labels[order[node.start:node.stop]])
+        if node.children is None:
+            leaves.append(node)
+            assert node.stop - node.start <= 64
+        else:
+            first, second = node.children
+            halves = [set(labels[order[c.start:c.stop]]) for c in (first, second)]
+            # a node of several bodies splits between them, never through one
+            assert len(bodies) == 1 or not (halves[0] & halves[1])
+            pending += [first, second]
+    assert all(len(np.unique(labels[order[leaf.start:leaf.stop]])) == 1 for leaf in leaves)
+    # a triangle soup (no shared vertices: every triangle its own body) still makes leaves of about 64
+    soup = three_buildings + np.random.default_rng(0).normal(scale=1e-9, size=three_buildings.shape)
+    soup_labels = body_labels(soup)
+    assert soup_labels.max() + 1 == len(soup)
+    order, root = panel_tree(soup.mean(axis=1), soup_labels, leaf=64)
+    np.testing.assert_array_equal(np.sort(order), np.arange(len(soup)))
+
+
+def test_the_set_up_never_holds_a_dense_matrix():
+    box = trimesh.creation.box([1.9, 1.9, 2.5])
+    box = box.subdivide().subdivide().subdivide().subdivide()              # 3072 faces
+    box.apply_translation([0.0, 0.0, 1.3])
+    n = len(box.faces)
+    tracemalloc.start()
+    try:
+        HierarchicalSolver(box.triangles, ground=True)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    # the dense path holds A and its LU factors (2 x 8 n^2 bytes, and the old one A^-1 besides); the tree its
+    # factors (about a third of n^2 numbers at this size, a fifth at 5628 panels) and one coupling at a time
+    assert peak < 8 * n ** 2
 
 
 def test_the_coupled_response_gives_the_flow_past_a_sphere(sphere):

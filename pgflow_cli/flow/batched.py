@@ -1,15 +1,9 @@
 """The per-step fast path: many vehicles' onsets, densities and flows as float32 matrix products.
 
-Three pieces, each exact to float32 round-off or to a stated bound:
+Two pieces, each exact to float32 round-off or to a stated bound:
 
 * :class:`PointInfluence` -- the normal velocity at panel centroids of
   unit point sources (one per row), the right-hand sides' building block;
-* :class:`CompressedInverse` -- A^-T (sigma = rhs @ A^-T) in blocks of
-  nearby panels: the diagonal blocks dense, the off-diagonal ones (panels of
-  different bodies or far parts of one) by their truncated SVD, whose ranks
-  are a few percent of the block sizes (measured: 3 to 7 at 1e-5 between
-  buildings 3 m apart; 16 % of A^-T kept for ten buildings), so one step's
-  solve costs a fraction of the dense product;
 * :class:`PanelField` -- the velocity of every panel (and its ground image)
   at many points, each point with its own densities: every panel as three
   point sources at its degree-2 Gauss points, a matrix product over all
@@ -25,12 +19,11 @@ panels or points.
 
 from __future__ import annotations
 
-
 import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
 
-from .common import FOUR_PI, FROM_LOW, FROM_RHS, INTO_LOW, INTO_RESULT, MIN_DISTANCE_SQ
+from .common import FOUR_PI, MIN_DISTANCE_SQ
 from .elements import ground_images
 from .jit import compiled_kernels
 from .kernel import FAR_FIELD_FACTOR, QUADRATURE_FACTOR, Panels, exact_kernel
@@ -40,27 +33,6 @@ SINGLE = np.float32
 #: Float32 (point, source) elements per chunk: 128 kB per temporary, so a
 #: chunk's half-dozen temporaries stay in a core's L2 cache.
 _CHUNK_ELEMENTS = 1 << 15
-
-#: Off-diagonal blocks are truncated where their singular values fall below
-#: this fraction of the largest singular value of A^-1 (cond(A) is of order
-#: 2 to 10, so the densities keep about this relative accuracy: a direction
-#: error of order 1e-5 rad, far inside the coupled path's 0.01 degree).
-#: Measured on paper_s3_city (1154 panels): 36 % of A^-T kept, against 51 %
-#: at 1e-6, and the per-step product is bound by reading those numbers.
-COMPRESSION_TOLERANCE = 1e-5
-
-#: Most panels per block of the compressed inverse: bodies larger than this
-#: are bisected (their halves' coupling is of higher rank, but still low).
-BLOCK_PANELS = 384
-
-#: Bodies smaller than BLOCK_PANELS / this are pooled into shared blocks.
-_SMALL_BODY_FRACTION = 8
-
-#: Randomized range finder for an off-diagonal block: a first guess of its
-#: rank plus oversampling; blocks whose rank reaches it are sampled twice as much.
-_RANK_GUESS = 24
-_OVERSAMPLING = 8
-
 
 #: Up to this many points (vehicles) per call, and sources per right-hand
 #: side, the compiled kernels of flow.compiled do the work; above it the
@@ -77,183 +49,6 @@ def body_labels(triangles: np.ndarray) -> np.ndarray:
     incidence = scipy.sparse.coo_matrix((np.ones(3 * n), (faces, n + vertex)), shape=(n + vertex.max() + 1,) * 2)
     _, labels = scipy.sparse.csgraph.connected_components(incidence, directed=False)
     return labels[:n]
-
-
-def bisect(points: np.ndarray, index: np.ndarray, leaf: int) -> list[np.ndarray]:
-    """Recursive coordinate bisection of points[index] (along the longest extent) into parts of <= leaf."""
-    parts, pending = [], [index]
-    while pending:
-        part = pending.pop()
-        if len(part) <= leaf:
-            parts.append(part)
-            continue
-        p = points[part]
-        axis = int(np.argmax(p.max(axis=0) - p.min(axis=0)))
-        ordered = part[np.argsort(p[:, axis], kind="stable")]
-        half = len(ordered) // 2
-        pending += [ordered[half:], ordered[:half]]
-    return parts
-
-
-def panel_blocks(triangles: np.ndarray, leaf: int = BLOCK_PANELS) -> list[np.ndarray]:
-    """Index arrays of the panels (n, 3, 3) by body, bodies larger than ``leaf`` bisected.
-
-    Bodies of fewer than leaf / 8 panels (or a triangle soup without shared
-    vertices) are pooled and bisected together, so no block is tiny.
-    """
-    labels = body_labels(triangles)
-    centroids = triangles.mean(axis=1)
-    sizes = np.bincount(labels)
-    small = np.isin(labels, np.nonzero(sizes < leaf // _SMALL_BODY_FRACTION)[0])
-    blocks = bisect(centroids, np.nonzero(small)[0], leaf) if small.any() else []
-    for body in np.nonzero(sizes >= leaf // _SMALL_BODY_FRACTION)[0]:
-        blocks += bisect(centroids, np.nonzero(labels == body)[0], leaf)
-    return blocks
-
-
-#: Power iterations for the 2-norm of A^-1 (a few suffice: only its order of magnitude sets the truncation).
-_POWER_ITERATIONS = 10
-
-
-def _norm_estimate(m: np.ndarray) -> float:
-    """The 2-norm of a square matrix by power iteration on m^T m from a fixed start."""
-    v = np.ones(len(m)) / np.sqrt(len(m))
-    norm = 0.0
-    for _ in range(_POWER_ITERATIONS):
-        w = m.T @ (m @ v)
-        norm = float(np.sqrt(np.linalg.norm(w)))
-        v = w / np.linalg.norm(w)
-    return norm
-
-
-def _low_rank(block: np.ndarray, threshold: float, rng: np.random.Generator):
-    """(left (p, r), right (r, q)) with left @ right within ``threshold`` (2-norm) of block, or None if dense is cheaper.
-
-    A randomized range finder whose sample doubles until it holds the block's
-    rank, given up (dense) once that rank could not beat storing the block: no
-    full SVD (measured in one process on one 5628-panel body: 10-12 s to
-    compress its A^-T this way, 20-39 s with a full SVD where the first guess
-    fell short; the same 12.7 % of A^-T kept).
-    """
-    p, q = block.shape
-    dense_rank = p * q / (p + q)
-    guess = min(_RANK_GUESS + _OVERSAMPLING, p, q)
-    while True:
-        basis, _ = np.linalg.qr(block @ rng.standard_normal((q, guess)))
-        u, s, vt = np.linalg.svd(basis.T @ block, full_matrices=False)
-        if guess >= min(p, q) or s[-1] <= threshold:
-            break
-        if guess >= dense_rank:
-            return None
-        guess = min(2 * guess, p, q)
-    rank = int(np.count_nonzero(s > threshold))
-    if rank * (p + q) >= p * q:
-        return None
-    return basis @ (u[:, :rank] * s[:rank]), vt[:rank]
-
-
-class CompressedInverse:
-    """sigma = rhs @ A^-T for many right-hand sides, from A^-T in compressed blocks (float32).
-
-    inverse_t : (n, n) float, A^-T
-    blocks : index arrays partitioning range(n) (e.g. :func:`panel_blocks`)
-    tolerance : relative truncation of the off-diagonal blocks
-
-    Works in block order: ``order`` (n,) lists the panels block by block,
-    :meth:`apply` takes and returns arrays whose columns follow it.
-    Attributes: order, bounds (blocks + 1,) column offsets, stored (float32
-    numbers kept; n^2 for the dense inverse).
-    """
-
-    def __init__(self, inverse_t: np.ndarray, blocks: list[np.ndarray], tolerance: float = COMPRESSION_TOLERANCE):
-        self.order = np.concatenate(blocks)
-        self.bounds = np.concatenate([[0], np.cumsum([len(b) for b in blocks])])
-        self.size = len(self.order)
-        m = np.asarray(inverse_t)[np.ix_(self.order, self.order)]
-        threshold = tolerance * _norm_estimate(m)
-        rng = np.random.default_rng(0)                # the randomized range finder, deterministic
-        count = len(blocks)
-        dense: dict[int, list[tuple[int, np.ndarray]]] = {i: [] for i in range(count)}
-        left: list[list[np.ndarray]] = [[] for _ in range(count)]
-        right: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(count)]
-        self.stored = 0
-        for j in range(count):
-            rows = slice(self.bounds[j], self.bounds[j + 1])
-            for i in range(count):
-                block = m[rows, self.bounds[i]:self.bounds[i + 1]]
-                factors = None if i == j else _low_rank(block, threshold, rng)
-                if factors is None:
-                    dense[i].append((j, np.ascontiguousarray(block, dtype=SINGLE)))
-                    self.stored += block.size
-                else:
-                    left[j].append(factors[0])
-                    right[i].append((j, len(left[j]) - 1, factors[1]))
-                    self.stored += factors[0].size + factors[1].size
-        # per source block j one product rhs_j @ [L_j1 L_j2 ...] into the columns of one array T
-        self._left, offsets, column = [], {}, 0
-        for j in range(count):
-            if left[j]:
-                stacked = np.ascontiguousarray(np.concatenate(left[j], axis=1), dtype=SINGLE)
-                self._left.append((j, column, stacked))
-                for slot, factor in enumerate(left[j]):
-                    offsets[j, slot] = column
-                    column += factor.shape[1]
-        self.rank = column
-        # per target block i: its dense blocks, and the T columns and stacked R factors of its low-rank ones
-        self._targets = []
-        for i in range(count):
-            columns = [np.arange(offsets[j, slot], offsets[j, slot] + r.shape[0]) for j, slot, r in right[i]]
-            stacked = (np.ascontiguousarray(np.concatenate([r for _, _, r in right[i]]), dtype=SINGLE)
-                       if right[i] else None)
-            self._targets.append((dense[i], np.concatenate(columns) if columns else None, stacked))
-        #: for flow.compiled: the products of :meth:`apply` as one program, its data and the rank
-        self.kernel_arrays = (*self._flattened(), self.rank)
-
-    def _flattened(self) -> tuple[np.ndarray, np.ndarray]:
-        """The products of :meth:`apply` as one program for flow.compiled.compressed_apply, in its order."""
-        program, pieces, offset = [], [], 0
-        b = self.bounds
-
-        def add(source: int, source_column: int, target: int, target_column: int, matrix: np.ndarray) -> None:
-            nonlocal offset
-            program.append((source, source_column, matrix.shape[0], target, target_column, matrix.shape[1], offset))
-            pieces.append(matrix.reshape(-1))
-            offset += matrix.size
-
-        for j, column, stacked in self._left:
-            add(FROM_RHS, b[j], INTO_LOW, column, stacked)
-        for i, (dense, columns, stacked) in enumerate(self._targets):
-            if stacked is not None:
-                # runs of consecutive low-rank columns, each with its rows of the stacked right factors
-                starts = np.concatenate([[0], np.nonzero(np.diff(columns) != 1)[0] + 1, [len(columns)]])
-                for first, last in zip(starts[:-1], starts[1:]):
-                    add(FROM_LOW, int(columns[first]), INTO_RESULT, b[i], stacked[first:last])
-            for j, block in dense:
-                add(FROM_RHS, b[j], INTO_RESULT, b[i], block)
-        data = np.concatenate(pieces) if pieces else np.zeros(0, dtype=SINGLE)
-        return np.array(program, dtype=np.int64).reshape(-1, 7), np.ascontiguousarray(data, dtype=SINGLE)
-
-    def apply(self, rhs: np.ndarray) -> np.ndarray:
-        """rhs (k, n) float32 in block order -> sigma (k, n) float32 in block order."""
-        compiled = compiled_kernels() if len(rhs) <= COMPILED_ROWS else None
-        if compiled is not None:
-            if np.ndim(rhs) != 2 or np.shape(rhs)[1] != self.size:      # the kernel reads unchecked
-                raise ValueError(f"rhs must have shape (k, {self.size}), got {np.shape(rhs)}")
-            return compiled.compressed_apply(np.ascontiguousarray(rhs, dtype=SINGLE), *self.kernel_arrays)
-        b = self.bounds
-        low = np.empty((len(rhs), self.rank), dtype=SINGLE)
-        for j, column, stacked in self._left:
-            np.matmul(rhs[:, b[j]:b[j + 1]], stacked, out=low[:, column:column + stacked.shape[1]])
-        out = np.empty((len(rhs), self.size), dtype=SINGLE)
-        for i, (dense, columns, stacked) in enumerate(self._targets):
-            target = out[:, b[i]:b[i + 1]]
-            if stacked is not None:
-                np.matmul(low[:, columns], stacked, out=target)
-            else:
-                target[...] = 0.0
-            for j, block in dense:
-                target += rhs[:, b[j]:b[j + 1]] @ block
-        return out
 
 
 def _chunks(count: int, width: int):

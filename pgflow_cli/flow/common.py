@@ -16,9 +16,9 @@ FOUR_PI = 4.0 * np.pi
 #: (never a vehicle, which is never on a panel) gets a finite, zero-offset term.
 MIN_DISTANCE_SQ = 1e-12
 
-#: The compiled solve's program (batched.CompressedInverse for compiled.compressed_apply): a product reads the
-#: right-hand sides or the low-rank products, and adds into the low-rank products or the result.
-FROM_RHS, FROM_LOW = 0, 1
+#: The compiled solve's program (flow.hierarchical's for compiled.compressed_apply): a product reads the
+#: right-hand sides, the low-rank products or the result so far, and adds into the low-rank products or the result.
+FROM_RHS, FROM_LOW, FROM_RESULT = 0, 1, 2
 INTO_LOW, INTO_RESULT = 0, 1
 
 #: Point elements closer than this to a point (squared, m^2: 1 micrometre) count as at it: it gets nothing

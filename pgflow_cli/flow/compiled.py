@@ -7,8 +7,11 @@ function (its twin, which tests/test_compiled.py holds it to) in one call:
 
 * :func:`right_hand_sides` -- batched.PointInfluence.right_hand_sides, in
   float64 from direct differences, stored as float32;
-* :func:`compressed_apply` -- batched.CompressedInverse.apply, its blocks
-  flattened into one program of products (float32, as the BLAS path);
+* :func:`compressed_apply` -- hierarchical.HierarchicalInverse.apply, its
+  nested updates flattened into one program of products (float32, as the
+  numpy path);
+* :func:`normal_influence` -- kernel.panel_normal_influence for a block of
+  the set-up's matrix (float64, rows in parallel): the same three tiers;
 * :func:`gauss_velocity` -- batched.PanelField.velocity: three Gauss points
   per panel from float32 differences (at least QUADRATURE_FACTOR radii
   long), the pairs closer than that by :func:`exact_velocity` (float64,
@@ -42,7 +45,8 @@ import math
 import numba
 import numpy as np
 
-from .common import COINCIDENT_SQ, FOUR_PI, FROM_LOW, FROM_RHS, INTO_LOW, INTO_RESULT, JIT_OPTIONS, MIN_DISTANCE_SQ
+from .common import (COINCIDENT_SQ, FOUR_PI, FROM_LOW, FROM_RESULT, FROM_RHS, INTO_LOW, INTO_RESULT, JIT_OPTIONS,
+                     MIN_DISTANCE_SQ)
 from .compiled_guidance import box_distance, command, near_bodies, signed_distance, stall
 from .kernel import SERIES_TERMS, SERIES_U_MAX, Panels
 
@@ -159,6 +163,51 @@ def gauss_velocity(x, shifted, sigma, gauss, weight, near_sq, centroids, normals
     return out
 
 
+@numba.njit(**JIT_OPTIONS, parallel=True)
+def normal_influence(rows, columns, targets, target_normals, gauss, far_sq, exact_sq, add, out,
+                     centroids, normals, areas, radii_sq, edge_normals, edge_lengths, offsets, slack):
+    """out (rows, columns) = (or += if ``add``) n_i . v_j(c_i): kernel.panel_normal_influence for one block.
+
+    rows, columns : (2,) int64 ranges [start, stop) of the targets (centroids
+    targets (3, m), unit normals target_normals (3, m)) and of the sources
+    (their Panels.layout, and gauss (3 Gauss points, 3, s) float); a pair
+    farther than far_sq panel radii squared is a point source, one within
+    exact_sq the exact kernel, between them three Gauss-point sources. The
+    rows run in parallel (numba threads).
+    """
+    start, stop = rows[0], rows[1]
+    first, last = columns[0], columns[1]
+    for a in numba.prange(stop - start):
+        i = start + a
+        work = np.empty((9, 3))
+        x = np.empty(3)
+        for d in range(3):
+            x[d] = targets[d, i]
+        n0, n1, n2 = target_normals[0, i], target_normals[1, i], target_normals[2, i]
+        for b in range(last - first):
+            j = first + b
+            d0, d1, d2 = x[0] - centroids[0, j], x[1] - centroids[1, j], x[2] - centroids[2, j]
+            dist_sq = d0 * d0 + d1 * d1 + d2 * d2
+            if dist_sq > far_sq * radii_sq[j]:
+                value = (n0 * d0 + n1 * d1 + n2 * d2) * areas[j] / (FOUR_PI * dist_sq * math.sqrt(dist_sq))
+            elif dist_sq <= exact_sq * radii_sq[j]:
+                u = exact_velocity(x, j, centroids, normals, areas, radii_sq, edge_normals, edge_lengths, offsets,
+                                   slack, work)
+                value = n0 * u[0] + n1 * u[1] + n2 * u[2]
+            else:
+                value = 0.0
+                for q in range(3):
+                    e0, e1, e2 = x[0] - gauss[q, 0, j], x[1] - gauss[q, 1, j], x[2] - gauss[q, 2, j]
+                    g_sq = e0 * e0 + e1 * e1 + e2 * e2
+                    if g_sq > 0.0:
+                        value += (n0 * e0 + n1 * e1 + n2 * e2) / (g_sq * math.sqrt(g_sq))
+                value *= areas[j] / (3.0 * FOUR_PI)
+            if add:
+                out[a, b] += value
+            else:
+                out[a, b] = value
+
+
 @numba.njit(**JIT_OPTIONS)
 def right_hand_sides(goals, strengths, sources, vehicles, mirror_goals, ground, centroids, normals):
     """(N, n) float32 right-hand sides: -q_k I(g_k) - sum_j vehicles[k, j] I(s_j), images as asked.
@@ -213,14 +262,14 @@ def _influence_row(point, mirror, centroids, normals, out):
 
 @numba.njit(**JIT_OPTIONS)
 def compressed_apply(rhs, program, data, rank):
-    """(k, n) float32 rhs @ A^-T by CompressedInverse's program.
+    """(k, n) float32 rhs @ A^-T by hierarchical.HierarchicalInverse's program.
 
     program : (P, 7) int64 rows (source, source column, p, target, target
     column, q, data offset): add source[:, column:column + p] @ the block
     (p, q) stored row-major at data[offset:] into the target's q columns;
-    the source is rhs or the low-rank products (k, rank), the target those
-    products or the result (common.FROM_*, INTO_*). Every target starts at
-    zero; rows run in order.
+    the source is rhs, the low-rank products (k, rank) or the result as it
+    stands, the target those products or the result (common.FROM_*,
+    INTO_*). Every target starts at zero; rows run in order.
     """
     k, n = rhs.shape
     low = np.zeros((k, rank), dtype=np.float32)
@@ -229,6 +278,8 @@ def compressed_apply(rhs, program, data, rank):
         source_kind, source_column, p, target_kind, target_column, q, offset = program[t]
         if source_kind == FROM_LOW:
             _accumulate(low, source_column, p, out, target_column, q, data, offset)
+        elif source_kind == FROM_RESULT:
+            _accumulate(out, source_column, p, low, target_column, q, data, offset)
         elif target_kind == INTO_LOW:
             _accumulate(rhs, source_column, p, low, target_column, q, data, offset)
         else:
@@ -366,6 +417,10 @@ def warm_up() -> None:
     gauss_velocity(x, x, np.ones((1, 1), dtype=np.float32), *field)
     right_hand_sides(x, np.ones(1), x, np.ones((1, 1)), True, True, *influence)
     compressed_apply(np.ones((1, 1), dtype=np.float32), *program)
+    block = np.empty((1, 1))
+    span = np.array([0, 1], dtype=np.int64)
+    normal_influence(span, span, influence[0], influence[1], panels.gauss_layout, 100.0, 9.0, False, block,
+                     *panels.layout)
     vehicle_onsets(x, np.ones(1), 1.0, True)
     distance, _, _, _ = stall(x, x + 1.0, x, 1.0, 1.0, 0.5)
     command(x, x, distance, 1.0, 1.0, 1.0)

@@ -22,6 +22,7 @@ point elements with their images) for the wall to hold.
 
 from __future__ import annotations
 
+import abc
 import logging
 
 import numpy as np
@@ -48,8 +49,8 @@ def ground_faces(triangles: np.ndarray) -> np.ndarray:
     return np.all(np.abs(triangles[..., 2]) <= tol, axis=1)
 
 
-class PanelSolver:
-    """Constant-density triangle source panels around closed outward meshes.
+class PanelGeometry(abc.ABC):
+    """The panels a solver solves for, and their flow: what PanelSolver and flow.hierarchical's solver share.
 
     triangles : (n, 3, 3) float, every building's triangles (m), vertices
         counter-clockwise seen from outside; each building watertight and
@@ -62,7 +63,8 @@ class PanelSolver:
 
     Attributes: triangles (n, 3, 3), centroids (n, 3), normals (n, 3),
     areas (n,) of the panels solved for (ground faces excluded, images
-    excluded); dropped (int) ground faces removed; matrix (n, n) A.
+    excluded); dropped (int) ground faces removed. A subclass gives
+    :meth:`solve_rhs`.
     """
 
     def __init__(self, triangles: np.ndarray, *, ground: bool = False,
@@ -81,17 +83,6 @@ class PanelSolver:
                 raise ValueError("every triangle lies on the ground (z = 0)")
         self.panels = Panels.from_triangles(tri)
         self.sources = self.panels.concatenate(self.panels.mirrored()) if self.ground else self.panels
-        n = len(self.panels)
-        # the images' columns are added to the panels' own as they come: two n x n arrays at most, not three
-        matrix = panel_normal_influence(self.panels, self.panels, far_factor)
-        matrix[np.arange(n), np.arange(n)] = 0.5
-        if self.ground:
-            matrix += panel_normal_influence(self.panels, self.panels.mirrored(), far_factor)
-        self.matrix = matrix
-        self._lu = scipy.linalg.lu_factor(matrix, check_finite=False)
-        self._inverse_t: np.ndarray | None = None
-        log.debug("panel solver: %d panels (%d ground faces dropped), images %s", n, self.dropped,
-                  "on" if self.ground else "off")
 
     @property
     def triangles(self) -> np.ndarray:
@@ -116,26 +107,9 @@ class PanelSolver:
     def __len__(self) -> int:
         return len(self.panels)
 
+    @abc.abstractmethod
     def solve_rhs(self, rhs: np.ndarray) -> np.ndarray:
         """Densities for right-hand sides: rhs (n,) or (k, n) -> sigma (n,) or (k, n), m/s."""
-        rhs = np.asarray(rhs, dtype=float)
-        n = len(self.panels)
-        if rhs.shape[-1] != n or rhs.ndim not in (1, 2):
-            raise ValueError(f"rhs must have shape ({n},) or (k, {n}), got {rhs.shape}")
-        return scipy.linalg.lu_solve(self._lu, rhs.T, check_finite=False).T
-
-    def inverse_transpose(self) -> np.ndarray:
-        """(n, n) float, C-contiguous A^-T, from the LU factors (computed once, cached).
-
-        ``rhs @ solver.inverse_transpose()`` solves many right-hand sides (k, n)
-        as one matrix product: a little faster per step than the triangular
-        solves, and as accurate (cond(A) is of order 1 to 10 for valid meshes).
-        """
-        if self._inverse_t is None:
-            n = len(self.panels)
-            self._inverse_t = np.ascontiguousarray(
-                scipy.linalg.lu_solve(self._lu, np.eye(n), trans=1, check_finite=False))
-        return self._inverse_t
 
     def solve(self, onset: np.ndarray) -> np.ndarray:
         """Densities that cancel the onset's normal flow at every centroid.
@@ -181,3 +155,46 @@ class PanelSolver:
         own = exact_kernel(self.centroids.T, *self.panels.layout_at(slice(None))).T  # (n, 3)
         own_normal = np.einsum("nd,nd->n", own, self.normals)
         return out + ((0.5 - own_normal) * sigma)[:, None] * self.normals
+
+
+class PanelSolver(PanelGeometry):
+    """Constant-density triangle source panels around closed outward meshes: the dense matrix, LU-factorized.
+
+    Arguments as :class:`PanelGeometry`'s. Attribute matrix (n, n): A.
+    """
+
+    def __init__(self, triangles: np.ndarray, *, ground: bool = False,
+                 far_factor: float | None = FAR_FIELD_FACTOR):
+        super().__init__(triangles, ground=ground, far_factor=far_factor)
+        n = len(self.panels)
+        # the images' columns are added to the panels' own as they come: two n x n arrays at most, not three
+        matrix = panel_normal_influence(self.panels, self.panels, far_factor)
+        matrix[np.arange(n), np.arange(n)] = 0.5
+        if self.ground:
+            matrix += panel_normal_influence(self.panels, self.panels.mirrored(), far_factor)
+        self.matrix = matrix
+        self._lu = scipy.linalg.lu_factor(matrix, check_finite=False)
+        self._inverse_t: np.ndarray | None = None
+        log.debug("panel solver: %d panels (%d ground faces dropped), images %s", n, self.dropped,
+                  "on" if self.ground else "off")
+
+    def solve_rhs(self, rhs: np.ndarray) -> np.ndarray:
+        """Densities for right-hand sides: rhs (n,) or (k, n) -> sigma (n,) or (k, n), m/s."""
+        rhs = np.asarray(rhs, dtype=float)
+        n = len(self.panels)
+        if rhs.shape[-1] != n or rhs.ndim not in (1, 2):
+            raise ValueError(f"rhs must have shape ({n},) or (k, {n}), got {rhs.shape}")
+        return scipy.linalg.lu_solve(self._lu, rhs.T, check_finite=False).T
+
+    def inverse_transpose(self) -> np.ndarray:
+        """(n, n) float, C-contiguous A^-T, from the LU factors (computed once, cached).
+
+        ``rhs @ solver.inverse_transpose()`` solves many right-hand sides (k, n)
+        as one matrix product: a little faster per step than the triangular
+        solves, and as accurate (cond(A) is of order 1 to 10 for valid meshes).
+        """
+        if self._inverse_t is None:
+            n = len(self.panels)
+            self._inverse_t = np.ascontiguousarray(
+                scipy.linalg.lu_solve(self._lu, np.eye(n), trans=1, check_finite=False))
+        return self._inverse_t

@@ -9,8 +9,8 @@ how it is computed (the physics is the same):
   everywhere, A^-T dense (float64 by default), the flow at each vehicle by
   the exact kernel: the paper's algorithm batched, equal to it to round-off;
 - :class:`CoupledResponse` (``coupled``): every building coupled with every
-  other; A^-T compressed (dense blocks per body, low-rank blocks between
-  bodies, float32), the right-hand sides and the flow at the vehicles as
+  other; A^-1 as nested low-rank updates (flow.hierarchical: no dense
+  matrix, float32 per step), the right-hand sides and the flow at the vehicles as
   float32 matrix products with three Gauss points per panel (exact kernel
   close to a panel): within 0.01 degree of exact;
 - :class:`ScaleResponse` (``scale``): buildings closer than
@@ -34,10 +34,10 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
 
-from pgflow_cli.flow import (FAR_FIELD_FACTOR, FOUR_PI, PanelSolver, Panels, ground_images,
+from pgflow_cli.flow import (FAR_FIELD_FACTOR, FOUR_PI, HierarchicalSolver, PanelSolver, Panels, ground_images,
                              point_source_normal_influence)
-from pgflow_cli.flow.batched import (SINGLE, CompressedInverse, NearPairs, PanelField, PointInfluence, body_labels,
-                                     compiled_kernels, panel_blocks)
+from pgflow_cli.flow.batched import SINGLE, NearPairs, PanelField, PointInfluence, body_labels, compiled_kernels
+from pgflow_cli.flow.hierarchical import Progress
 from pgflow_cli.geometry.clearance import box_distance as numpy_box_distance
 
 if TYPE_CHECKING:
@@ -117,27 +117,28 @@ class ExactResponse:
 
 
 class CoupledResponse:
-    """Every building coupled: compressed float32 A^-T, float32 right-hand sides and flow (flow.batched)."""
+    """Every building coupled: A^-1 by flow.hierarchical (float32 per step), float32 right-hand sides and flow."""
 
     method = "coupled"
 
-    def __init__(self, triangles: np.ndarray, config: GuidanceConfig, far_factor: float = FAR_FIELD_FACTOR):
+    def __init__(self, triangles: np.ndarray, config: GuidanceConfig, far_factor: float = FAR_FIELD_FACTOR,
+                 progress: Progress | None = None):
         self.config = config
-        self.solver = PanelSolver(triangles, ground=config.ground)
+        self.solver = HierarchicalSolver(triangles, ground=config.ground, progress=progress)
         solver = self.solver
-        self.inverse = CompressedInverse(solver.inverse_transpose(), panel_blocks(solver.triangles))
-        self.entries = self.inverse.stored
-        order = self.inverse.order                                           # everything below in block order
-        panels = solver.panels.take(order)
-        self.origin = np.append(solver.centroids[:, :2].mean(axis=0), 0.0)    # z = 0 keeps images exact mirrors
-        self._influence = PointInfluence(panels.centroids, panels.normals, self.origin)
-        self.field = PanelField(panels, config.ground, self.origin, far_factor)
+        order = solver.order                                                 # everything below in tree order
         self._freestream = np.array(config.freestream, dtype=float)
         self._freestream_sigma = solver.solve_rhs(-(solver.normals @ self._freestream))[order].astype(SINGLE)
         uniform = np.zeros((3, len(solver), 3))
         uniform[0, :, 0] = uniform[1, :, 1] = uniform[2, :, 2] = 1.0
         response = solver.solve(uniform)                                           # (3, n) east, north, up
         self.lateral_sigma = response[:2, order].astype(SINGLE)
+        self.inverse = solver.inverse(release=True)                     # the float64 factors are not kept
+        self.entries = self.inverse.stored
+        panels = solver.panels.take(order)
+        self.origin = np.append(solver.centroids[:, :2].mean(axis=0), 0.0)    # z = 0 keeps images exact mirrors
+        self._influence = PointInfluence(panels.centroids, panels.normals, self.origin)
+        self.field = PanelField(panels, config.ground, self.origin, far_factor)
         # far away the buildings answer a uniform onset u as a dipole p = u @ polarizability (3, 3), at
         # the base centre with the ground images (whose vertical moments cancel theirs)
         low, high = solver.triangles.reshape(-1, 3).min(axis=0), solver.triangles.reshape(-1, 3).max(axis=0)
@@ -152,7 +153,7 @@ class CoupledResponse:
                                   config.ground and config.mirror_goals, self._freestream, self.origin,
                                   *self._influence.kernel_arrays, *self.inverse.kernel_arrays, self._freestream_sigma,
                                   *self.field.kernel_arrays)
-        log.debug("coupled solve: %d panels in %d blocks, %.0f %% of A^-T stored", len(solver),
+        log.debug("coupled solve: %d panels in %d leaves, %.0f %% of n^2 stored", len(solver),
                   len(self.inverse.bounds) - 1, 100.0 * self.inverse.stored / len(solver) ** 2)
 
     def sigma(self, onsets: Onsets) -> np.ndarray:

@@ -1,0 +1,358 @@
+"""The coupled solve without a dense matrix: A^-1 as nested low-rank updates of its diagonal blocks (HODLR).
+
+The panels are ordered along a binary tree: whole bodies are split between
+the two halves of a node while a node holds more than one, then a body is
+bisected along its longest extent, down to leaves of at most LEAF_PANELS
+panels. At a node with halves 1 and 2 the matrix is
+
+    A = [[A_1, A_12], [A_21, A_2]],   A_12 ~ P_1 Q_2^T,   A_21 ~ P_2 Q_1^T,
+
+the couplings truncated where their singular values fall below TOLERANCE of
+the matrix's scale (measured on a 5628-panel block, the top coupling keeps
+141 of 2814 directions; between buildings 1 m apart a few tens). With
+D = diag(A_1, A_2), U = diag(P_1, P_2), V = [[0, Q_1], [Q_2, 0]] the
+Woodbury identity gives
+
+    A^-1 b = y - W S^-1 V^T y,   y = D^-1 b,   W = D^-1 U,   S = I + V^T W,
+
+where D^-1 is the halves' own solves (the same identity one level down, a
+dense inverse at a leaf). Nothing larger than one coupling block is ever
+held, and every block of A is assembled once (flow.compiled.normal_influence
+when numba is here, else kernel.panel_normal_influence). The set-up costs
+O(n^2) for the assembly and about O(n r^2 log n) for the rest, not the dense
+path's O(n^3); a solve costs O(n (leaf + r log n)) per right-hand side.
+
+:class:`HierarchicalSolver` is flow.solver.PanelSolver's interface over it
+(float64, panels in their given order); its :meth:`~HierarchicalSolver.inverse`
+is the per-step float32 form, the same products flattened into one program
+of flow.compiled.compressed_apply (the numpy path runs the same program).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .batched import COMPILED_ROWS, body_labels
+from .common import FROM_LOW, FROM_RESULT, FROM_RHS, INTO_LOW, INTO_RESULT
+from .jit import compiled_kernels
+from .kernel import FAR_FIELD_FACTOR, QUADRATURE_FACTOR, Panels, panel_normal_influence
+from .solver import PanelGeometry
+
+log = logging.getLogger(__name__)
+
+SINGLE = np.float32
+
+#: Most panels in a leaf (its block of A is inverted densely).
+LEAF_PANELS = 384
+
+#: Couplings are truncated where their singular values fall below this fraction of A's scale (the largest
+#: 2-norm of a leaf's block, about 0.5 to 1): the densities keep about this relative accuracy (cond(A) is
+#: of order 2 to 10), a direction error of order 1e-5 rad, far inside the coupled path's 0.01 degree.
+TOLERANCE = 1e-5
+
+#: Randomized range finder: a first guess of a coupling's rank plus oversampling, doubled until it holds it.
+_RANK_GUESS = 32
+_OVERSAMPLING = 8
+_POWER_ITERATIONS = 10
+
+#: progress(stage, done, total): called as the set-up goes (stages "assembly", "factorization").
+Progress = Callable[[str, int, int], None]
+
+
+def _split_bodies(index: np.ndarray, labels: np.ndarray, centroids: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Two groups of whole bodies of the panels ``index``, about equal in panels; None for one body (or bodies
+    that cannot be told apart by their centres)."""
+    bodies, inverse, counts = np.unique(labels[index], return_inverse=True, return_counts=True)
+    if len(bodies) < 2:
+        return None
+    centres = np.zeros((len(bodies), 3))
+    np.add.at(centres, inverse, centroids[index])
+    centres /= counts[:, None]
+    extent = centres.max(axis=0) - centres.min(axis=0)
+    axis = int(np.argmax(extent))
+    if extent[axis] <= 0.0:
+        return None
+    ordered = np.argsort(centres[:, axis], kind="stable")
+    running = np.cumsum(counts[ordered])
+    cut = int(np.clip(np.searchsorted(running, running[-1] / 2.0), 0, len(bodies) - 2)) + 1
+    first = np.isin(inverse, ordered[:cut])
+    return index[first], index[~first]
+
+
+def _bisect(index: np.ndarray, centroids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The panels ``index`` halved along their longest extent (stable)."""
+    p = centroids[index]
+    axis = int(np.argmax(p.max(axis=0) - p.min(axis=0)))
+    ordered = index[np.argsort(p[:, axis], kind="stable")]
+    half = len(ordered) // 2
+    return ordered[:half], ordered[half:]
+
+
+@dataclass
+class _Node:
+    """Panels [start, stop) of the tree order; a leaf (no children) or two halves split at ``middle``."""
+
+    start: int
+    stop: int
+    children: tuple["_Node", "_Node"] | None = None
+    # filled by the build: a leaf's (A_leaf^-1)^T; a node's Q_1 (n_1, r_b), Q_2 (n_2, r_a) and S^-T W^T (r, n)
+    leaf_inverse_t: np.ndarray | None = None
+    q1: np.ndarray | None = None
+    q2: np.ndarray | None = None
+    update: np.ndarray | None = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def middle(self) -> int:
+        return self.children[0].stop
+
+
+def panel_tree(centroids: np.ndarray, labels: np.ndarray, leaf: int = LEAF_PANELS) -> tuple[np.ndarray, _Node]:
+    """(order (n,), root): the tree's panel order and its root node (see the module docstring)."""
+    order: list[np.ndarray] = []
+
+    def grow(index: np.ndarray, start: int) -> _Node:
+        if len(index) <= leaf:
+            order.append(index)
+            return _Node(start, start + len(index))
+        halves = _split_bodies(index, labels, centroids) or _bisect(index, centroids)
+        first = grow(halves[0], start)
+        second = grow(halves[1], first.stop)
+        return _Node(start, second.stop, (first, second))
+
+    root = grow(np.arange(len(centroids)), 0)
+    return np.concatenate(order), root
+
+
+def _post_order(root: _Node) -> list[_Node]:
+    out, pending = [], [(root, False)]
+    while pending:
+        node, expanded = pending.pop()
+        if node.children is None or expanded:
+            out.append(node)
+        else:
+            pending += [(node, True), (node.children[1], False), (node.children[0], False)]
+    return out
+
+
+def _low_rank(block: np.ndarray, threshold: float, rng: np.random.Generator,
+              rank_guess: int = _RANK_GUESS) -> tuple[np.ndarray, np.ndarray]:
+    """(left (p, r), right (r, q)), left @ right within ``threshold`` (2-norm) of block; dense as one factor
+    where no rank below min(p, q) / 2 holds it. The sample starts at rank_guess plus oversampling."""
+    p, q = block.shape
+    guess = min(rank_guess + _OVERSAMPLING, p, q)
+    while True:
+        basis, _ = np.linalg.qr(block @ rng.standard_normal((q, guess)))
+        u, s, vt = np.linalg.svd(basis.T @ block, full_matrices=False)
+        if guess >= min(p, q) or s[-1] <= threshold:
+            break
+        guess = min(2 * guess, p, q)
+    rank = int(np.count_nonzero(s > threshold))
+    if rank >= min(p, q) / 2:                      # not worth factoring: keep the block itself
+        return (block, np.eye(q)) if q <= p else (np.eye(p), block)
+    return basis @ (u[:, :rank] * s[:rank]), vt[:rank]
+
+
+def _norm_estimate(m: np.ndarray) -> float:
+    """The 2-norm of a square matrix by power iteration on m^T m from a fixed start."""
+    v = np.ones(len(m)) / np.sqrt(len(m))
+    norm = 0.0
+    for _ in range(_POWER_ITERATIONS):
+        w = m.T @ (m @ v)
+        norm = float(np.sqrt(np.linalg.norm(w)))
+        v = w / np.linalg.norm(w)
+    return norm
+
+
+class _Assembler:
+    """Blocks of A (panels in tree order): the panels' own influence plus their ground images'."""
+
+    def __init__(self, panels: Panels, ground: bool, far_factor: float | None):
+        self.panels = panels
+        self.sources = [panels, panels.mirrored()] if ground else [panels]
+        self.far_factor = far_factor
+        self.kernels = compiled_kernels() if far_factor is not None else None
+        self._targets = (np.ascontiguousarray(panels.centroids.T), np.ascontiguousarray(panels.normals.T))
+
+    def block(self, rows: tuple[int, int], columns: tuple[int, int], diagonal: bool = False) -> np.ndarray:
+        """A[rows, columns] (float64): ranges [start, stop) of the tree order; ``diagonal``: a_ii = 1/2."""
+        out = np.empty((rows[1] - rows[0], columns[1] - columns[0]))
+        if self.kernels is not None:
+            span_r, span_c = np.array(rows, dtype=np.int64), np.array(columns, dtype=np.int64)
+            for copy, sources in enumerate(self.sources):
+                self.kernels.normal_influence(span_r, span_c, *self._targets, sources.gauss_layout,
+                                              self.far_factor ** 2, min(QUADRATURE_FACTOR, self.far_factor) ** 2,
+                                              copy > 0, out, *sources.layout)
+                if copy == 0 and diagonal:
+                    out[np.diag_indices(len(out))] = 0.5
+            return out
+        targets = self.panels.take(np.arange(*rows))
+        for copy, sources in enumerate(self.sources):
+            part = panel_normal_influence(targets, sources.take(np.arange(*columns)), self.far_factor)
+            if copy == 0:
+                out[...] = part
+                if diagonal:
+                    out[np.diag_indices(len(out))] = 0.5
+            else:
+                out += part
+        return out
+
+
+def _solve(node: _Node, rhs: np.ndarray) -> np.ndarray:
+    """(k, n_node) densities for right-hand sides rhs (k, n_node), rows: sigma = rhs @ A_node^-T (float64)."""
+    if node.children is None:
+        return rhs @ node.leaf_inverse_t
+    first, second = node.children
+    cut = first.stop - node.start
+    out = np.empty_like(rhs)
+    out[:, :cut] = _solve(first, rhs[:, :cut])
+    out[:, cut:] = _solve(second, rhs[:, cut:])
+    low = np.concatenate([out[:, cut:] @ node.q2, out[:, :cut] @ node.q1], axis=1)
+    out -= low @ node.update
+    return out
+
+
+def build_tree(panels: Panels, labels: np.ndarray, *, ground: bool, far_factor: float | None = FAR_FIELD_FACTOR,
+               tolerance: float = TOLERANCE, leaf: int = LEAF_PANELS,
+               progress: Progress | None = None) -> tuple[np.ndarray, _Node]:
+    """(order, root): the factorization of A for ``panels`` (given order; ``labels`` their bodies)."""
+    order, root = panel_tree(panels.centroids, labels, leaf)
+    assembler = _Assembler(panels.take(order), ground, far_factor)
+    nodes = _post_order(root)
+    leaves = [node for node in nodes if node.children is None]
+    rng = np.random.default_rng(0)                 # the randomized range finder, deterministic
+    scale = 0.0
+    for done, node in enumerate(leaves):
+        block = assembler.block((node.start, node.stop), (node.start, node.stop), diagonal=True)
+        scale = max(scale, _norm_estimate(block))
+        node.leaf_inverse_t = np.ascontiguousarray(np.linalg.inv(block).T)
+        if progress:
+            progress("assembly", done + 1, len(leaves))
+    threshold = tolerance * scale
+    inner = [node for node in nodes if node.children is not None]
+    for done, node in enumerate(inner):
+        first, second = node.children
+        span_1, span_2 = (first.start, first.stop), (second.start, second.stop)
+        # a node's couplings have about 1 to 2 times its halves' ranks (measured): a guess that rarely resamples
+        guess = max([_RANK_GUESS] + [int(1.5 * max(c.extra["ranks"])) for c in node.children if c.children])
+        p1, q2t = _low_rank(assembler.block(span_1, span_2), threshold, rng, guess)   # A_12 ~ P_1 Q_2^T
+        p2, q1t = _low_rank(assembler.block(span_2, span_1), threshold, rng, guess)   # A_21 ~ P_2 Q_1^T
+        w1t, w2t = _solve(first, p1.T), _solve(second, p2.T)                          # (A_1^-1 P_1)^T, ...
+        ra, rb = len(p1.T), len(p2.T)
+        s = np.eye(ra + rb)
+        s[:ra, ra:] = q2t @ w2t.T
+        s[ra:, :ra] = q1t @ w1t.T
+        wt = np.zeros((ra + rb, node.stop - node.start))
+        cut = first.stop - node.start
+        wt[:ra, :cut] = w1t
+        wt[ra:, cut:] = w2t
+        node.q1, node.q2 = np.ascontiguousarray(q1t.T), np.ascontiguousarray(q2t.T)
+        node.update = np.linalg.solve(s.T, wt)                                        # S^-T W^T
+        node.extra["ranks"] = (ra, rb)
+        if progress:
+            progress("factorization", done + 1, len(inner))
+    return order, root
+
+
+class HierarchicalInverse:
+    """sigma = rhs @ A^-T for many right-hand sides (float32, tree order), flow.compiled's program and numpy's.
+
+    Attributes: order (n,) the tree's panel order (apply's columns follow
+    it), bounds the leaves' column offsets, size, stored (float32 numbers
+    kept; n^2 for a dense inverse), rank (low-rank columns of the program),
+    kernel_arrays (program, data, rank) for flow.compiled.compressed_apply.
+    """
+
+    def __init__(self, order: np.ndarray, root: _Node):
+        self.order = order
+        self.size = len(order)
+        nodes = _post_order(root)
+        self.bounds = np.array([0] + [node.stop for node in nodes if node.children is None])
+        program, pieces, offset, column = [], [], 0, 0
+
+        def add(source: int, source_column: int, target: int, target_column: int, matrix: np.ndarray) -> None:
+            nonlocal offset
+            program.append((source, source_column, matrix.shape[0], target, target_column, matrix.shape[1], offset))
+            pieces.append(np.ascontiguousarray(matrix, dtype=SINGLE).reshape(-1))
+            offset += matrix.size
+
+        for node in nodes:
+            if node.children is None:
+                add(FROM_RHS, node.start, INTO_RESULT, node.start, node.leaf_inverse_t)
+                continue
+            first, second = node.children
+            ra, rb = node.q2.shape[1], node.q1.shape[1]
+            add(FROM_RESULT, second.start, INTO_LOW, column, node.q2)
+            add(FROM_RESULT, first.start, INTO_LOW, column + ra, node.q1)
+            add(FROM_LOW, column, INTO_RESULT, node.start, -node.update)
+            column += ra + rb
+        self.rank = column
+        self.program = np.array(program, dtype=np.int64).reshape(-1, 7)
+        self.data = np.concatenate(pieces) if pieces else np.zeros(0, dtype=SINGLE)
+        self.stored = int(self.data.size)
+        self.kernel_arrays = (self.program, self.data, self.rank)
+
+    def apply(self, rhs: np.ndarray) -> np.ndarray:
+        """rhs (k, n) float32 in tree order -> sigma (k, n) float32 in tree order."""
+        if np.ndim(rhs) != 2 or np.shape(rhs)[1] != self.size:
+            raise ValueError(f"rhs must have shape (k, {self.size}), got {np.shape(rhs)}")
+        compiled = compiled_kernels() if len(rhs) <= COMPILED_ROWS else None
+        if compiled is not None:
+            return compiled.compressed_apply(np.ascontiguousarray(rhs, dtype=SINGLE), *self.kernel_arrays)
+        rhs = np.asarray(rhs, dtype=SINGLE)
+        low = np.zeros((len(rhs), self.rank), dtype=SINGLE)
+        out = np.zeros((len(rhs), self.size), dtype=SINGLE)
+        buffers = {FROM_RHS: rhs, FROM_LOW: low, FROM_RESULT: out}
+        for source, source_column, p, target, target_column, q, offset in self.program:
+            block = self.data[offset:offset + p * q].reshape(p, q)
+            into = low if target == INTO_LOW else out
+            into[:, target_column:target_column + q] += buffers[source][:, source_column:source_column + p] @ block
+        return out
+
+
+class HierarchicalSolver(PanelGeometry):
+    """flow.solver.PanelSolver's densities without its dense matrix: the tree factorization (float64).
+
+    triangles, ground, far_factor as PanelSolver's (far_factor None: the
+    exact kernel everywhere, in numpy); labels (n,) the body of each
+    triangle (None: found from shared vertices); progress as build_tree's.
+    """
+
+    def __init__(self, triangles: np.ndarray, *, ground: bool = False,
+                 far_factor: float | None = FAR_FIELD_FACTOR, tolerance: float = TOLERANCE,
+                 leaf: int = LEAF_PANELS, progress: Progress | None = None):
+        super().__init__(triangles, ground=ground, far_factor=far_factor)
+        labels = body_labels(self.panels.vertices)
+        self.order, self._root = build_tree(self.panels, labels, ground=self.ground, far_factor=far_factor,
+                                            tolerance=tolerance, leaf=leaf, progress=progress)
+        self.ranks = [node.extra["ranks"] for node in _post_order(self._root) if node.children is not None]
+        log.debug("hierarchical solve: %d panels, %d leaves, largest coupling rank %d", len(self),
+                  sum(1 for node in _post_order(self._root) if node.children is None),
+                  max((max(r) for r in self.ranks), default=0))
+
+    def solve_rhs(self, rhs: np.ndarray) -> np.ndarray:
+        """Densities for right-hand sides: rhs (n,) or (k, n) -> sigma (n,) or (k, n), m/s (float64)."""
+        if self._root is None:
+            raise RuntimeError("the float64 factorization was released by inverse()")
+        rhs = np.asarray(rhs, dtype=float)
+        n = len(self)
+        if rhs.shape[-1] != n or rhs.ndim not in (1, 2):
+            raise ValueError(f"rhs must have shape ({n},) or (k, {n}), got {rhs.shape}")
+        rows = np.atleast_2d(rhs)
+        out = np.empty_like(rows)
+        out[:, self.order] = _solve(self._root, rows[:, self.order])
+        return out[0] if rhs.ndim == 1 else out
+
+    def inverse(self, release: bool = False) -> HierarchicalInverse:
+        """The per-step float32 form of the factorization (tree order); ``release`` drops the float64 one
+        (half the memory, and of a cached response), after which :meth:`solve_rhs` raises RuntimeError."""
+        if self._root is None:
+            raise RuntimeError("the float64 factorization was released by inverse()")
+        inverse = HierarchicalInverse(self.order, self._root)
+        if release:
+            self._root = None
+        return inverse
