@@ -173,10 +173,12 @@ def normal_influence(rows, columns, targets, target_normals, gauss, far_sq, exac
     (their Panels.layout, and gauss (3 Gauss points, 3, s) float); a pair
     farther than far_sq panel radii squared is a point source, one within
     exact_sq the exact kernel, between them three Gauss-point sources. The
-    rows run in parallel (numba threads).
+    rows run in parallel (numba threads); each row is first filled as point
+    sources in one branch-free (vectorised) pass, then its close pairs redone.
     """
     start, stop = rows[0], rows[1]
     first, last = columns[0], columns[1]
+    scale = areas / FOUR_PI
     for a in numba.prange(stop - start):
         i = start + a
         work = np.empty((9, 3))
@@ -184,16 +186,25 @@ def normal_influence(rows, columns, targets, target_normals, gauss, far_sq, exac
         for d in range(3):
             x[d] = targets[d, i]
         n0, n1, n2 = target_normals[0, i], target_normals[1, i], target_normals[2, i]
+        x0, x1, x2 = x[0], x[1], x[2]                    # scalars: the loads leave the vectorised loop
+        row = np.empty(last - first)
+        near = np.empty(last - first, dtype=np.bool_)
         for b in range(last - first):
             j = first + b
-            d0, d1, d2 = x[0] - centroids[0, j], x[1] - centroids[1, j], x[2] - centroids[2, j]
+            d0, d1, d2 = x0 - centroids[0, j], x1 - centroids[1, j], x2 - centroids[2, j]
             dist_sq = d0 * d0 + d1 * d1 + d2 * d2
-            if dist_sq > far_sq * radii_sq[j]:
-                value = (n0 * d0 + n1 * d1 + n2 * d2) * areas[j] / (FOUR_PI * dist_sq * math.sqrt(dist_sq))
-            elif dist_sq <= exact_sq * radii_sq[j]:
+            row[b] = (n0 * d0 + n1 * d1 + n2 * d2) * scale[j] / (dist_sq * math.sqrt(dist_sq))
+            near[b] = dist_sq <= far_sq * radii_sq[j]
+        for b in range(last - first):
+            if not near[b]:
+                continue
+            j = first + b
+            d0, d1, d2 = x0 - centroids[0, j], x1 - centroids[1, j], x2 - centroids[2, j]
+            dist_sq = d0 * d0 + d1 * d1 + d2 * d2
+            if dist_sq <= exact_sq * radii_sq[j]:
                 u = exact_velocity(x, j, centroids, normals, areas, radii_sq, edge_normals, edge_lengths, offsets,
                                    slack, work)
-                value = n0 * u[0] + n1 * u[1] + n2 * u[2]
+                row[b] = n0 * u[0] + n1 * u[1] + n2 * u[2]
             else:
                 value = 0.0
                 for q in range(3):
@@ -201,11 +212,13 @@ def normal_influence(rows, columns, targets, target_normals, gauss, far_sq, exac
                     g_sq = e0 * e0 + e1 * e1 + e2 * e2
                     if g_sq > 0.0:
                         value += (n0 * e0 + n1 * e1 + n2 * e2) / (g_sq * math.sqrt(g_sq))
-                value *= areas[j] / (3.0 * FOUR_PI)
-            if add:
-                out[a, b] += value
-            else:
-                out[a, b] = value
+                row[b] = value * scale[j] / 3.0
+        if add:
+            for b in range(last - first):
+                out[a, b] += row[b]
+        else:
+            for b in range(last - first):
+                out[a, b] = row[b]
 
 
 @numba.njit(**JIT_OPTIONS)

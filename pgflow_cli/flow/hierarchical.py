@@ -142,19 +142,30 @@ def _post_order(root: _Node) -> list[_Node]:
 def _low_rank(block: np.ndarray, threshold: float, rng: np.random.Generator,
               rank_guess: int = _RANK_GUESS) -> tuple[np.ndarray, np.ndarray]:
     """(left (p, r), right (r, q)), left @ right within ``threshold`` (2-norm) of block; dense as one factor
-    where no rank below min(p, q) / 2 holds it. The sample starts at rank_guess plus oversampling."""
+    where no rank below min(p, q) / 2 holds it.
+
+    A randomized range finder: a sample of rank_guess plus oversampling
+    columns, grown (by as many again, the earlier products kept) until its
+    smallest singular value is below the threshold. The singular values
+    come from the small Gram matrix of the projected block (an eigenproblem
+    of the sample's size, not an SVD of the block's width).
+    """
     p, q = block.shape
-    guess = min(rank_guess + _OVERSAMPLING, p, q)
+    width = min(rank_guess + _OVERSAMPLING, p, q)
+    sample = block @ rng.standard_normal((q, width))
     while True:
-        basis, _ = np.linalg.qr(block @ rng.standard_normal((q, guess)))
-        u, s, vt = np.linalg.svd(basis.T @ block, full_matrices=False)
-        if guess >= min(p, q) or s[-1] <= threshold:
+        basis, _ = np.linalg.qr(sample)
+        projected = basis.T @ block                                   # (k, q): block ~ basis @ projected
+        values, vectors = np.linalg.eigh(projected @ projected.T)     # ascending: squared singular values
+        if width >= min(p, q) or values[0] <= threshold ** 2:
             break
-        guess = min(2 * guess, p, q)
-    rank = int(np.count_nonzero(s > threshold))
-    if rank >= min(p, q) / 2:                      # not worth factoring: keep the block itself
+        extra = min(width, min(p, q) - width)
+        sample = np.concatenate([sample, block @ rng.standard_normal((q, extra))], axis=1)
+        width += extra
+    keep = vectors[:, values > threshold ** 2]
+    if keep.shape[1] >= min(p, q) / 2:             # not worth factoring: keep the block itself
         return (block, np.eye(q)) if q <= p else (np.eye(p), block)
-    return basis @ (u[:, :rank] * s[:rank]), vt[:rank]
+    return basis @ keep, keep.T @ projected
 
 
 def _norm_estimate(m: np.ndarray) -> float:
