@@ -119,10 +119,9 @@ def test_gauss_velocity_is_the_panel_field(monkeypatch, solver):
     assert np.all(np.linalg.norm(got - expected, axis=1) <= 1e-5 * np.linalg.norm(expected, axis=1))
     with pytest.raises(ValueError, match="sigma"):          # the kernel reads unchecked: the wrapper checks
         field.velocity(points, sigma[:, :-1])
-    # beyond COMPILED_ROWS points the numpy path answers, identically
-    many = np.concatenate([points, points])
-    np.testing.assert_array_equal(field.velocity(many, np.concatenate([sigma, sigma])),
-                                  _numpy(monkeypatch, lambda: field.velocity(many, np.concatenate([sigma, sigma]))))
+    # more points are split between threads, each part the same kernel: the same numbers, row by row
+    many = np.concatenate([points] * 4)
+    np.testing.assert_array_equal(field.velocity(many, np.concatenate([sigma] * 4)), np.concatenate([got] * 4))
 
 
 @pytest.mark.parametrize("mirror_goals, ground", [(False, True), (True, True), (False, False)])

@@ -58,7 +58,7 @@ def _points_around(triangles, count, rng):
     return panels.centroids[pick] + offset + rng.normal(scale=0.05, size=(count, 3))
 
 
-def test_panel_field_matches_the_exact_kernel(three_buildings):
+def test_panel_field_matches_the_exact_kernel(three_buildings, monkeypatch):
     rng = np.random.default_rng(3)
     solver = PanelSolver(three_buildings.triangles, ground=True, far_factor=None)
     points = _points_around(solver.triangles, 60, rng)
@@ -78,10 +78,15 @@ def test_panel_field_matches_the_exact_kernel(three_buildings):
     exact_far = solver.velocity(far, share.astype(float))
     got_far = field.velocity(far, share, far=True)
     assert np.all(np.linalg.norm(got_far - exact_far, axis=1) <= 5e-3 * np.linalg.norm(exact_far, axis=1))
-    # the bulk near-pair correction gives the same as the per-call one
+    # the bulk near-pair correction gives the same as the per-call one (numpy's, not the compiled kernel)
     apart, pairs = field.velocity_apart(points, sigma.astype(np.float32))
     assert len(pairs.rows) > 0
-    np.testing.assert_allclose(apart + pairs.correction(len(points)), got, rtol=1e-12, atol=1e-15)
+    with monkeypatch.context() as patch:
+        patch.setenv("PGFLOW_JIT", "off")
+        in_numpy = field.velocity(points, sigma.astype(np.float32))
+    np.testing.assert_allclose(apart + pairs.correction(len(points)), in_numpy, rtol=1e-12, atol=1e-15)
+    # the compiled kernel (60 points: split between threads) gives the same to float32 round-off
+    np.testing.assert_allclose(got, in_numpy, rtol=0, atol=1e-5 * np.abs(in_numpy).max())
 
 
 @pytest.mark.parametrize("jit", ["off", "on"])

@@ -37,8 +37,8 @@ def test_auto_follows_the_grown_body_not_the_clearance_mesh():
     # a 1 x 1 x 2 m box grown by 0.25 m: 1.5 m is its smallest feature, so the cap sets the size
     assert meshes[0].panel_size == pytest.approx(MAX_AUTO_PANEL_M)
     assert len(meshes[0].mesh.faces) < 1500
-    old = _scenario([BOX], panel_size=0.05, flow_panel_size=None)       # null: the clearance mesh's size
-    with pytest.raises(GeometryError, match="over the limit of 10,000.*raise guidance.panel_size"):
+    old = _scenario([BOX], panel_size=0.03, flow_panel_size=None)       # null: the clearance mesh's size
+    with pytest.raises(GeometryError, match=f"over the limit of {MAX_GUIDANCE_PANELS:,}.*raise guidance.panel_size"):
         scene_meshes(old, standoff(old))
 
 
@@ -104,8 +104,9 @@ def test_check_prints_the_set_up_estimate_for_the_panels_guidance_solves(tmp_pat
     assert result.exit_code == 0, result.output
     text = " ".join(result.output.split())
     assert "(panel size 0.2 m); its set-up takes about 1 s and" in text, text
-    # the fit reproduces what pgflow bench --setup measured (2184 panels: 1.7 s, 165 MiB; 5628: 8.9 s, 1037 MiB)
-    for panels, seconds, mib in ((2184, 1.7, 165), (5628, 8.9, 1037)):
+    # the fit reproduces what pgflow bench --setup measured (2184 panels: 0.7 s, 30 MiB; 5628: 1.5 s, 128 MiB;
+    # 20736: 16.5 s, 1187 MiB)
+    for panels, seconds, mib in ((2184, 0.7, 30), (5628, 1.5, 128), (20736, 16.5, 1187)):
         estimate_s, estimate_bytes = setup_estimate(panels)
         assert estimate_s == pytest.approx(seconds, rel=0.2) and estimate_bytes / 2**20 == pytest.approx(mib, rel=0.2)
 

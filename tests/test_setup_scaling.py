@@ -9,15 +9,16 @@ anything of the size of the dense matrix.
 """
 
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
 
 from pgflow_cli.bench import bench_scene
-from pgflow_cli.flow import HierarchicalSolver, PanelSolver
+from pgflow_cli.flow import FAR_FIELD_FACTOR, HierarchicalSolver, PanelSolver
 from pgflow_cli.flow.batched import body_labels
-from pgflow_cli.flow.hierarchical import TOLERANCE, panel_tree
+from pgflow_cli.flow.hierarchical import TOLERANCE, _Assembler, panel_tree
 from pgflow_cli.guidance.responses import CoupledResponse
 from pgflow_cli.scenario.models import GuidanceConfig
 
@@ -47,10 +48,16 @@ def test_the_tree_solves_as_the_dense_lu_does(case, sphere, three_buildings):
     assert max(max(r) for r in tree.ranks) < 128
     rhs = np.random.default_rng(3).normal(size=(6, len(dense)))
     # truncation, plus the assembly's tier boundaries (a pair at exactly 3 panel radii may take either rule)
-    assert _relative(tree.solve_rhs(rhs), dense.solve_rhs(rhs)) < 20 * TOLERANCE
+    assert _relative(tree.solve_rhs(rhs), dense.solve_rhs(rhs)) < 10 * TOLERANCE
     uniform = np.zeros((len(dense), 3))
     uniform[:, 0] = 1.0
-    assert _relative(tree.solve(uniform), dense.solve(uniform)) < 20 * TOLERANCE
+    assert _relative(tree.solve(uniform), dense.solve(uniform)) < 10 * TOLERANCE
+    # the algebra alone: a tree truncated at 1e-10 is the LU of the very matrix its blocks come from
+    strict = HierarchicalSolver(triangles, ground=ground, leaf=128, tolerance=1e-10)
+    matrix = _Assembler(strict.panels.take(strict.order), ground, FAR_FIELD_FACTOR).block(
+        (0, len(strict)), (0, len(strict)), diagonal=True)
+    expected = np.linalg.solve(matrix, rhs[:, strict.order].T).T
+    assert _relative(strict.solve_rhs(rhs)[:, strict.order], expected) < 1e-8
 
 
 def test_the_float32_program_applies_the_same_inverse(monkeypatch, three_buildings):
@@ -126,3 +133,41 @@ def test_the_coupled_response_gives_the_flow_past_a_sphere(sphere):
     analytic = east + 0.5 * (east - 3.0 * (unit @ [1.0, 0.0, 0.0])[:, None] * unit) / r ** 3
     # collocation on 1280 faces: 0.73 % of U at r = 1.5 R (DESIGN); the float32 far field adds little
     assert np.linalg.norm(flow - analytic, axis=1).max() <= 0.01
+
+
+def test_the_set_up_tells_its_stages_with_counts(three_buildings):
+    from pgflow_cli.guidance import Guidance
+
+    heard = []
+    Guidance(three_buildings, GuidanceConfig(solver="coupled", exact_panels=0),
+             progress=lambda stage, done, total: heard.append((stage, done, total)))
+    stages = [stage for stage, _, _ in heard]
+    assert stages[0] == "leaves" and stages[-1] == "couplings" and set(stages) == {"leaves", "couplings"}
+    for stage in ("leaves", "couplings"):
+        counts = [(done, total) for s, done, total in heard if s == stage]
+        assert [done for done, _ in counts] == list(range(1, len(counts) + 1))
+        assert {total for _, total in counts} == {len(counts)}
+    # in the scale mode each cluster says which it is
+    heard.clear()
+    Guidance(three_buildings, GuidanceConfig(solver="scale", cluster_gap=0.01),
+             progress=lambda stage, done, total: heard.append(stage))
+    clusters = {stage.split(",")[0] for stage in heard}
+    assert len(clusters) == 3 and all(c.startswith("cluster ") and c.endswith("/3") for c in clusters)
+
+
+def test_a_terminal_shows_the_stages_and_a_pipe_nothing():
+    import io
+
+    from rich.console import Console
+
+    from pgflow_cli.cli.progress import guidance_progress
+    from pgflow_cli.scenario import load_scene
+
+    scene = load_scene(Path(__file__).resolve().parents[1] / "scenarios" / "paper_s2_gate.yaml")
+    with guidance_progress(Console(file=io.StringIO()), scene) as told:
+        assert told is None                                        # not a terminal: nothing to tell
+    screen = io.StringIO()
+    with guidance_progress(Console(file=screen, force_terminal=True, width=160), scene) as told:
+        told("couplings", 3, 7)
+    text = screen.getvalue()
+    assert "building the guidance" in text and "couplings" in text and "3/7" in text

@@ -10,7 +10,7 @@ import typer
 
 from pgflow_cli.cli.errors import EXIT_FLIGHT_FAILED, EXIT_OK, exit_on, fail, located, reason
 from pgflow_cli.cli.outputs import check_outputs
-from pgflow_cli.cli.progress import GUIDANCE_STAGE, FlightView, stage
+from pgflow_cli.cli.progress import FlightView, guidance_progress, stage
 from pgflow_cli.cli.render import (fly_loop_summary, mocap_rows, mocap_table, plan_table, preflight_summary,
                                    report_tables)
 from pgflow_cli.cli.view import VIEW_HELP, VIEW_PORT, VIEW_PORT_HELP, check_view, grown_meshes, live_view
@@ -82,8 +82,8 @@ def fly(
     with exit_on(OSError, f"--out {out}: cannot write the log folders there: "):
         out.mkdir(parents=True, exist_ok=True)
     # the panel solve is factorized here, before anything takes off
-    with exit_on(ValueError, describe=lambda exc: located(scenario, exc)), stage(errors, GUIDANCE_STAGE):
-        guidance = Guidance.from_scenario(plan)
+    with exit_on(ValueError, describe=lambda exc: located(scenario, exc)), guidance_progress(errors, scene) as told:
+        guidance = Guidance.from_scenario(plan, progress=told)
     mocap = plan.arena.mocap
     listen = mocap.local if "local" in mocap.model_fields_set else f"the address routed to {mocap.server}"
     with exit_on(OSError, f"{scenario}: arena.mocap: cannot listen on {listen} "

@@ -10,7 +10,7 @@ import typer
 
 from pgflow_cli.cli.errors import EXIT_FLIGHT_FAILED, EXIT_OK, exit_on, fail, located, reason
 from pgflow_cli.cli.outputs import check_outputs, make_parent
-from pgflow_cli.cli.progress import frame_bar, guidance_stage, stage
+from pgflow_cli.cli.progress import frame_bar, guidance_progress, stage
 from pgflow_cli.cli.render import progress_bar, report_tables, resimulation, sim_timing
 from pgflow_cli.cli.view import VIEW_HELP, VIEW_PORT, VIEW_PORT_HELP, check_view, grown_meshes, live_view
 
@@ -66,8 +66,8 @@ def sim(
     with exit_on(ScenarioError):
         with stage(errors, f"meshing {scenario}"):
             scene = load_scene(scenario)
-    with exit_on(ValueError, describe=lambda exc: located(scenario, exc)), stage(errors, guidance_stage(scene)):
-        guidance = Guidance.from_scenario(scene.scenario)
+    with exit_on(ValueError, describe=lambda exc: located(scenario, exc)), guidance_progress(errors, scene) as told:
+        guidance = Guidance.from_scenario(scene.scenario, progress=told)
     total = scene.scenario.sim.duration_s if duration is None else duration
     progress = progress_bar("sim", errors)
     plan = scene.scenario

@@ -10,7 +10,7 @@ and landed.  Stdout keeps only the plan and the report.
 from __future__ import annotations
 
 import contextlib
-from typing import Iterator, Sequence
+from typing import Callable, Iterator, Sequence
 
 #: The stage that can take half a minute the first time, and why.
 GUIDANCE_STAGE = "building the guidance (the first run also compiles numba, ~30 s)"
@@ -26,6 +26,29 @@ def guidance_stage(scene) -> str:
     seconds, size = setup_estimate(panels)
     return (f"building the guidance: {panels:,} panels, about {seconds:.0f} s and {size / 2**20:.0f} MiB "
             f"(the first run also compiles numba, ~30 s)")
+
+
+@contextlib.contextmanager
+def guidance_progress(console, scene) -> Iterator[Callable[[str, int, int], None] | None]:
+    """The guidance stage on ``console`` (a terminal only): its estimate, then the set-up's stages with counts.
+
+    Yields the ``progress`` callback for Guidance.from_scenario (None where
+    ``console`` is not a terminal: nothing is shown).
+    """
+    if not console.is_terminal:
+        yield None
+        return
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    text = guidance_stage(scene)
+    with Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), console=console, transient=True) as bar:
+        task = bar.add_task(text, total=None)
+
+        def update(stage: str, done: int, total: int) -> None:
+            bar.update(task, description=f"{text}; {stage}", completed=done, total=total)
+
+        yield update
 
 
 #: Event kinds a plain view does not print one by one (a busy machine overruns many ticks; the summary counts them).

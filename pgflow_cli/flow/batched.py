@@ -25,7 +25,7 @@ import scipy.sparse.csgraph
 
 from .common import FOUR_PI, MIN_DISTANCE_SQ
 from .elements import ground_images
-from .jit import compiled_kernels
+from .jit import compiled_kernels, in_threads
 from .kernel import FAR_FIELD_FACTOR, QUADRATURE_FACTOR, Panels, exact_kernel
 
 SINGLE = np.float32
@@ -38,6 +38,9 @@ _CHUNK_ELEMENTS = 1 << 15
 #: side, the compiled kernels of flow.compiled do the work; above it the
 #: matrix products (BLAS) below are faster.
 COMPILED_ROWS = 16
+
+#: PanelField.velocity's compiled points are split between threads in parts of at least this many.
+_POINTS_PER_THREAD = 8
 
 
 def body_labels(triangles: np.ndarray) -> np.ndarray:
@@ -100,7 +103,20 @@ class PointInfluence:
         return out
 
     def with_images(self, points: np.ndarray, mirror: bool) -> np.ndarray:
-        """(m, n) float32: :meth:`__call__` for points (m, 3), plus their ground images' if ``mirror``."""
+        """(m, n) float32: :meth:`__call__` for points (m, 3), plus their ground images' if ``mirror``.
+
+        Compiled (float64 differences, split between threads) where numba is here, else numpy's float32.
+        """
+        compiled = compiled_kernels()
+        if compiled is not None:
+            shifted = np.ascontiguousarray(np.asarray(points, dtype=float).reshape(-1, 3) - self.origin)
+            out = np.empty((len(shifted), self.count), dtype=SINGLE)
+
+            def part(first: int, last: int) -> None:
+                compiled.point_influence(shifted[first:last], mirror, *self.kernel_arrays, out[first:last])
+
+            in_threads(len(shifted), part, _POINTS_PER_THREAD)
+            return out
         if not mirror:
             return self(points)
         both = self(np.concatenate([points, ground_images(points)]))
@@ -176,14 +192,23 @@ class PanelField:
 
     def velocity(self, points: np.ndarray, sigma: np.ndarray, *, far: bool = False) -> np.ndarray:
         """points (m, 3) m, sigma (m, n) densities (float32, one row per point) -> (m, 3) float, m/s."""
-        compiled = compiled_kernels() if len(points) <= COMPILED_ROWS and not far else None
-        if compiled is not None:
+        compiled = compiled_kernels() if not far else None
+        if compiled is not None:                       # faster than the products at any count (measured)
             x = np.ascontiguousarray(points, dtype=float)
             if x.ndim != 2 or x.shape[1] != 3 or np.shape(sigma) != (len(x), self.count):   # read unchecked
                 raise ValueError(f"points (m, 3) and sigma (m, {self.count}) expected, got {x.shape} and "
                                  f"{np.shape(sigma)}")
-            return compiled.gauss_velocity(x, x - self.origin, np.ascontiguousarray(sigma, dtype=SINGLE),
-                                           *self.kernel_arrays)
+            shifted, sigma = x - self.origin, np.ascontiguousarray(sigma, dtype=SINGLE)
+            if len(x) < 2 * _POINTS_PER_THREAD:
+                return compiled.gauss_velocity(x, shifted, sigma, *self.kernel_arrays)
+            out = np.empty((len(x), 3))
+
+            def part(first: int, last: int) -> None:
+                out[first:last] = compiled.gauss_velocity(x[first:last], shifted[first:last], sigma[first:last],
+                                                          *self.kernel_arrays)
+
+            in_threads(len(x), part, _POINTS_PER_THREAD)
+            return out
         out, near = self.velocity_apart(points, sigma, far=far)
         if len(near.rows):
             out += near.correction(len(out))

@@ -6,12 +6,13 @@ arithmetic, sets its cost. Each kernel here does the work of one numpy
 function (its twin, which tests/test_compiled.py holds it to) in one call:
 
 * :func:`right_hand_sides` -- batched.PointInfluence.right_hand_sides, in
-  float64 from direct differences, stored as float32;
+  float64 from direct differences, stored as float32 (:func:`point_influence`
+  its unit rows alone, for many points);
 * :func:`compressed_apply` -- hierarchical.HierarchicalInverse.apply, its
   nested updates flattened into one program of products (float32, as the
   numpy path);
 * :func:`normal_influence` -- kernel.panel_normal_influence for a block of
-  the set-up's matrix (float64, rows in parallel): the same three tiers;
+  the set-up's matrix (float64; jit.in_threads splits its rows): the same three tiers;
 * :func:`gauss_velocity` -- batched.PanelField.velocity: three Gauss points
   per panel from float32 differences (at least QUADRATURE_FACTOR radii
   long), the pairs closer than that by :func:`exact_velocity` (float64,
@@ -129,9 +130,9 @@ def gauss_velocity(x, shifted, sigma, gauss, weight, near_sq, centroids, normals
     m, n = sigma.shape
     count = gauss.shape[2]
     out = np.zeros((m, 3))
+    floor = np.float32(MIN_DISTANCE_SQ)
     near = np.empty(count, dtype=np.bool_)
     work = np.empty((9, 3))
-    floor = np.float32(MIN_DISTANCE_SQ)
     for i in range(m):
         x0, x1, x2 = np.float32(shifted[i, 0]), np.float32(shifted[i, 1]), np.float32(shifted[i, 2])
         for s in range(count):
@@ -163,7 +164,7 @@ def gauss_velocity(x, shifted, sigma, gauss, weight, near_sq, centroids, normals
     return out
 
 
-@numba.njit(**JIT_OPTIONS, parallel=True)
+@numba.njit(**JIT_OPTIONS)
 def normal_influence(rows, columns, targets, target_normals, gauss, far_sq, exact_sq, add, out,
                      centroids, normals, areas, radii_sq, edge_normals, edge_lengths, offsets, slack):
     """out (rows, columns) = (or += if ``add``) n_i . v_j(c_i): kernel.panel_normal_influence for one block.
@@ -172,23 +173,25 @@ def normal_influence(rows, columns, targets, target_normals, gauss, far_sq, exac
     targets (3, m), unit normals target_normals (3, m)) and of the sources
     (their Panels.layout, and gauss (3 Gauss points, 3, s) float); a pair
     farther than far_sq panel radii squared is a point source, one within
-    exact_sq the exact kernel, between them three Gauss-point sources. The
-    rows run in parallel (numba threads); each row is first filled as point
-    sources in one branch-free (vectorised) pass, then its close pairs redone.
+    exact_sq the exact kernel, between them three Gauss-point sources. Each
+    row is first filled as point sources in one branch-free (vectorised)
+    pass, then its close pairs redone. Serial and free of the GIL: callers
+    split the rows between threads (jit.in_threads; numba's own threads
+    would not survive a fork, which the tests' fuzzer does).
     """
     start, stop = rows[0], rows[1]
     first, last = columns[0], columns[1]
     scale = areas / FOUR_PI
-    for a in numba.prange(stop - start):
+    work = np.empty((9, 3))
+    x = np.empty(3)
+    row = np.empty(last - first)
+    near = np.empty(last - first, dtype=np.bool_)
+    for a in range(stop - start):
         i = start + a
-        work = np.empty((9, 3))
-        x = np.empty(3)
         for d in range(3):
             x[d] = targets[d, i]
         n0, n1, n2 = target_normals[0, i], target_normals[1, i], target_normals[2, i]
         x0, x1, x2 = x[0], x[1], x[2]                    # scalars: the loads leave the vectorised loop
-        row = np.empty(last - first)
-        near = np.empty(last - first, dtype=np.bool_)
         for b in range(last - first):
             j = first + b
             d0, d1, d2 = x0 - centroids[0, j], x1 - centroids[1, j], x2 - centroids[2, j]
@@ -252,6 +255,20 @@ def right_hand_sides(goals, strengths, sources, vehicles, mirror_goals, ground, 
         for i in range(n):
             out[k, i] = row[i]
     return out
+
+
+@numba.njit(**JIT_OPTIONS)
+def point_influence(points, mirror, centroids, normals, out):
+    """out (m, n) float32 = I(points[k]) (+ I(image) if ``mirror``): batched.PointInfluence.with_images.
+
+    points (m, 3) float, shifted as the centroids (3, n); normals (3, n). In
+    float64 from direct differences, stored as float32.
+    """
+    row = np.empty(centroids.shape[1])
+    for k in range(len(points)):
+        _influence_row(points[k], mirror, centroids, normals, row)
+        for i in range(len(row)):
+            out[k, i] = row[i]
 
 
 @numba.njit(**JIT_OPTIONS)
@@ -429,6 +446,7 @@ def warm_up() -> None:
                  one32, *field)
     gauss_velocity(x, x, np.ones((1, 1), dtype=np.float32), *field)
     right_hand_sides(x, np.ones(1), x, np.ones((1, 1)), True, True, *influence)
+    point_influence(x, True, *influence, np.empty((1, 1), dtype=np.float32))
     compressed_apply(np.ones((1, 1), dtype=np.float32), *program)
     block = np.empty((1, 1))
     span = np.array([0, 1], dtype=np.int64)

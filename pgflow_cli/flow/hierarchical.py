@@ -9,7 +9,7 @@ panels. At a node with halves 1 and 2 the matrix is
 
 the couplings truncated where their singular values fall below TOLERANCE of
 the matrix's scale (measured on a 5628-panel block, the top coupling keeps
-141 of 2814 directions; between buildings 1 m apart a few tens). With
+about 80 of 2814 directions; between groups of buildings 1 m apart a few tens). With
 D = diag(A_1, A_2), U = diag(P_1, P_2), V = [[0, Q_1], [Q_2, 0]] the
 Woodbury identity gives
 
@@ -38,7 +38,7 @@ import numpy as np
 
 from .batched import COMPILED_ROWS, body_labels
 from .common import FROM_LOW, FROM_RESULT, FROM_RHS, INTO_LOW, INTO_RESULT
-from .jit import compiled_kernels
+from .jit import compiled_kernels, in_threads
 from .kernel import FAR_FIELD_FACTOR, QUADRATURE_FACTOR, Panels, panel_normal_influence
 from .solver import PanelGeometry
 
@@ -51,15 +51,20 @@ LEAF_PANELS = 384
 
 #: Couplings are truncated where their singular values fall below this fraction of A's scale (the largest
 #: 2-norm of a leaf's block, about 0.5 to 1): the densities keep about this relative accuracy (cond(A) is
-#: of order 2 to 10), a direction error of order 1e-5 rad, far inside the coupled path's 0.01 degree.
-TOLERANCE = 1e-5
+#: of order 2 to 10). Measured: coupled commands within 0.001 degree of the reference (tests/test_fastpaths,
+#: the bound is 0.01), and a third fewer numbers per step than at 1e-5 (15 % of n^2 on the ten-box scene).
+TOLERANCE = 1e-4
 
 #: Randomized range finder: a first guess of a coupling's rank plus oversampling, doubled until it holds it.
 _RANK_GUESS = 32
 _OVERSAMPLING = 8
 _POWER_ITERATIONS = 10
 
-#: progress(stage, done, total): called as the set-up goes (stages "assembly", "factorization").
+#: The assembly kernel's rows are split between threads in parts of at least this many.
+_ROWS_PER_THREAD = 32
+
+#: progress(stage, done, total): called as the set-up goes: "leaves" (each assembled and inverted), then
+#: "couplings" (each node's two assembled, truncated and folded into the factorization).
 Progress = Callable[[str, int, int], None]
 
 
@@ -193,11 +198,15 @@ class _Assembler:
         """A[rows, columns] (float64): ranges [start, stop) of the tree order; ``diagonal``: a_ii = 1/2."""
         out = np.empty((rows[1] - rows[0], columns[1] - columns[0]))
         if self.kernels is not None:
-            span_r, span_c = np.array(rows, dtype=np.int64), np.array(columns, dtype=np.int64)
+            span_c = np.array(columns, dtype=np.int64)
             for copy, sources in enumerate(self.sources):
-                self.kernels.normal_influence(span_r, span_c, *self._targets, sources.gauss_layout,
-                                              self.far_factor ** 2, min(QUADRATURE_FACTOR, self.far_factor) ** 2,
-                                              copy > 0, out, *sources.layout)
+                def part(first: int, last: int, add: bool = copy > 0, sources: Panels = sources) -> None:
+                    span_r = np.array([rows[0] + first, rows[0] + last], dtype=np.int64)
+                    self.kernels.normal_influence(span_r, span_c, *self._targets, sources.gauss_layout,
+                                                  self.far_factor ** 2, min(QUADRATURE_FACTOR, self.far_factor) ** 2,
+                                                  add, out[first:last], *sources.layout)
+
+                in_threads(len(out), part, _ROWS_PER_THREAD)
                 if copy == 0 and diagonal:
                     out[np.diag_indices(len(out))] = 0.5
             return out
@@ -242,7 +251,7 @@ def build_tree(panels: Panels, labels: np.ndarray, *, ground: bool, far_factor: 
         scale = max(scale, _norm_estimate(block))
         node.leaf_inverse_t = np.ascontiguousarray(np.linalg.inv(block).T)
         if progress:
-            progress("assembly", done + 1, len(leaves))
+            progress("leaves", done + 1, len(leaves))
     threshold = tolerance * scale
     inner = [node for node in nodes if node.children is not None]
     for done, node in enumerate(inner):
@@ -265,7 +274,7 @@ def build_tree(panels: Panels, labels: np.ndarray, *, ground: bool, far_factor: 
         node.update = np.linalg.solve(s.T, wt)                                        # S^-T W^T
         node.extra["ranks"] = (ra, rb)
         if progress:
-            progress("factorization", done + 1, len(inner))
+            progress("couplings", done + 1, len(inner))
     return order, root
 
 
@@ -314,15 +323,24 @@ class HierarchicalInverse:
         compiled = compiled_kernels() if len(rhs) <= COMPILED_ROWS else None
         if compiled is not None:
             return compiled.compressed_apply(np.ascontiguousarray(rhs, dtype=SINGLE), *self.kernel_arrays)
-        rhs = np.asarray(rhs, dtype=SINGLE)
-        low = np.zeros((len(rhs), self.rank), dtype=SINGLE)
-        out = np.zeros((len(rhs), self.size), dtype=SINGLE)
-        buffers = {FROM_RHS: rhs, FROM_LOW: low, FROM_RESULT: out}
+        return self._products(np.asarray(rhs, dtype=SINGLE))
+
+    def _products(self, rhs: np.ndarray) -> np.ndarray:
+        """The program in numpy for rhs (k, n) float32."""
+        # transposed (panels x right-hand sides): every slice a product reads or writes is contiguous
+        rhs_t = np.ascontiguousarray(rhs.T)
+        low = np.empty((self.rank, len(rhs)), dtype=SINGLE)
+        out = np.empty_like(rhs_t)
+        buffers = {FROM_RHS: rhs_t, FROM_LOW: low, FROM_RESULT: out}
         for source, source_column, p, target, target_column, q, offset in self.program:
-            block = self.data[offset:offset + p * q].reshape(p, q)
-            into = low if target == INTO_LOW else out
-            into[:, target_column:target_column + q] += buffers[source][:, source_column:source_column + p] @ block
-        return out
+            block = self.data[offset:offset + p * q].reshape(p, q).T
+            into = (low if target == INTO_LOW else out)[target_column:target_column + q]
+            product = block @ buffers[source][source_column:source_column + p]
+            if source == FROM_LOW:
+                into += product                       # a node's update of what its halves solved
+            else:
+                into[...] = product                   # a leaf's solve, or a node's low-rank products: first writes
+        return np.ascontiguousarray(out.T)
 
 
 class HierarchicalSolver(PanelGeometry):

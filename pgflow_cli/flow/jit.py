@@ -4,6 +4,9 @@
 users can switch the kernels off at any time); :func:`load_compiled`
 imports and warms the kernels at most once per process. The fast paths of
 flow.batched, and guidance, ask here before each call of a kernel.
+:func:`in_threads` splits a kernel's rows between threads: the kernels
+release the GIL, and plain threads, started per call, survive a fork
+(numba's OpenMP threads would not).
 """
 
 from __future__ import annotations
@@ -11,6 +14,8 @@ from __future__ import annotations
 import functools
 import logging
 import os
+import threading
+from typing import Callable
 
 log = logging.getLogger(__name__)
 
@@ -34,3 +39,47 @@ def load_compiled():
         log.warning("compiled kernels unavailable, every step runs in numpy: %s: %s", type(error).__name__, error)
         return None
     return compiled
+
+
+#: Most threads :func:`in_threads` uses (the cores this process may run on, at most this many).
+MAX_THREADS = 4
+
+
+@functools.lru_cache(maxsize=1)
+def thread_count() -> int:
+    """The threads :func:`in_threads` splits work between: the usable cores, 1 to MAX_THREADS."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    return max(1, min(MAX_THREADS, cores))
+
+
+def in_threads(count: int, work: Callable[[int, int], None], minimum: int) -> None:
+    """work(start, stop) over rows [0, count), split into one part per thread (this one and fresh ones).
+
+    ``work`` must release the GIL (a nogil kernel) and write only its own
+    rows. Fewer than ``minimum`` rows a part: fewer parts (one call below it).
+    An exception in a part is raised here, after every part has ended.
+    """
+    parts = max(1, min(thread_count(), count // max(minimum, 1)))
+    if parts == 1:
+        work(0, count)
+        return
+    bounds = [count * k // parts for k in range(parts + 1)]
+    failures: list[BaseException] = []
+
+    def part(k: int) -> None:
+        try:
+            work(bounds[k], bounds[k + 1])
+        except BaseException as error:          # raised again in the calling thread
+            failures.append(error)
+
+    threads = [threading.Thread(target=part, args=(k,), daemon=True) for k in range(1, parts)]
+    for thread in threads:
+        thread.start()
+    part(0)
+    for thread in threads:
+        thread.join()
+    if failures:
+        raise failures[0]

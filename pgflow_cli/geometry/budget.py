@@ -12,8 +12,9 @@ a factor of two); :func:`check_panels` refuses the meshed scene over the limit.
 The limits: :data:`MAX_MESH_PANELS` for the buildings' own meshes (clearance
 and contacts: meshing 66 000 triangles takes ~6 s here), and
 :data:`MAX_GUIDANCE_PANELS` for the grown bodies guidance solves for (its
-set-up holds several dense n x n matrices: ~34 bytes x n^2 measured, 3.2 GiB and
-about 40 s at 10 000 panels: guidance.build.setup_estimate).
+set-up, flow.hierarchical, holds one coupling of half the panels at a time: measured
+16.8 s and 1.5 GiB at 20 736 panels on this 2-core machine, so 25 000 stays within
+30 s and 4 GiB: guidance.build.setup_estimate).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ ESTIMATE_SLACK = 2.0
 MAX_MESH_PANELS = 60_000
 """The buildings' meshes (``guidance.panel_size``), the whole scene."""
 
-MAX_GUIDANCE_PANELS = 10_000
+MAX_GUIDANCE_PANELS = 25_000
 """The grown bodies guidance solves for (at ``guidance.flow_panel_size``), the whole scene."""
 
 _COARSE_PANEL_M = 1e6   # a panel larger than any building: the coarsest solid of each shape

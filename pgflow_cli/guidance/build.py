@@ -23,23 +23,25 @@ from pgflow_cli.cache import cached, digest, source_digest
 from pgflow_cli.guidance.responses import CoupledResponse, ExactResponse, ScaleResponse
 
 if TYPE_CHECKING:
+    from pgflow_cli.flow.hierarchical import Progress
     from pgflow_cli.scenario.models import GuidanceConfig
 
 
-#: The cold set-up of n panels (coupled solve) takes about FIXED + PER_N2 n^2 + PER_N3 n^3 seconds and
-#: BYTES_PER_N2 n^2 bytes at its peak: fitted to ``pgflow bench --setup`` on the shared 2-core host
-#: (2184 panels: 1.7 s, 165 MiB; 5628: 8.9 s, 1037 MiB; load 1.8): assembly and compression go as
-#: n^2, the LU and the dense inverse as n^3 (measured apart: 5.5-6.5 s of the 5628-panel set-up).
-SETUP_FIXED_S = 0.8
-SETUP_S_PER_N2 = 8.7e-8
-SETUP_S_PER_N3 = 3.0e-11
-SETUP_BYTES_PER_N2 = 34.0
+#: The cold set-up of n panels (coupled or scale solve, flow.hierarchical) takes about FIXED + PER_N2 n^2
+#: seconds and FIXED_BYTES + BYTES_PER_N2 n^2 bytes at its peak: fitted to ``pgflow bench --setup`` on the
+#: shared 2-core host (one block: 2184 panels 0.7 s, 30 MiB; 5628: 1.4-1.7 s, 128-145 MiB; 20736: 15.4-18.0 s,
+#: 1137-1237 MiB; load 1.0-2.0): the assembly of every block and the largest couplings' range finders go as
+#: n^2; the factors, a few percent of n^2 numbers, stay below the largest coupling (a quarter of n^2).
+SETUP_FIXED_S = 0.5
+SETUP_S_PER_N2 = 3.7e-8
+SETUP_FIXED_BYTES = 20 * 2**20
+SETUP_BYTES_PER_N2 = 2.8
 
 
 def setup_estimate(panels: int) -> tuple[float, float]:
     """(seconds, bytes): about what a cold guidance set-up of ``panels`` panels costs on a 2-core machine."""
     n = float(panels)
-    return SETUP_FIXED_S + SETUP_S_PER_N2 * n**2 + SETUP_S_PER_N3 * n**3, SETUP_BYTES_PER_N2 * n**2
+    return SETUP_FIXED_S + SETUP_S_PER_N2 * n**2, SETUP_FIXED_BYTES + SETUP_BYTES_PER_N2 * n**2
 
 
 def solver_method(config: GuidanceConfig, panels: int) -> str:
@@ -75,15 +77,19 @@ def response_key(triangles: np.ndarray, config: GuidanceConfig, method: str, dty
     return digest(triangles, config.model_dump_json(), method, np.dtype(dtype).str, scipy.__version__, code_digest())
 
 
-def cached_response(triangles: np.ndarray, config: GuidanceConfig, method: str, dtype: type):
-    """The buildings' response for ``method``, from the on-disk cache (pgflow_cli.cache) when built before."""
+def cached_response(triangles: np.ndarray, config: GuidanceConfig, method: str, dtype: type,
+                    progress: Progress | None = None):
+    """The buildings' response for ``method``, from the on-disk cache (pgflow_cli.cache) when built before.
+
+    progress(stage, done, total) hears a coupled or scale build's stages (flow.hierarchical.Progress).
+    """
 
     def build():
         if method == "exact":
             return ExactResponse(triangles, config, dtype)
         if method == "coupled":
-            return CoupledResponse(triangles, config)
-        return ScaleResponse(triangles, config)
+            return CoupledResponse(triangles, config, progress=progress)
+        return ScaleResponse(triangles, config, progress=progress)
 
     return cached("guidance", response_key(triangles, config, method, dtype), build)
 

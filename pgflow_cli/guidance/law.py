@@ -45,6 +45,7 @@ from pgflow_cli.scenario.models import Drone, GuidanceConfig, standoff
 if TYPE_CHECKING:
     import trimesh
 
+    from pgflow_cli.flow.hierarchical import Progress
     from pgflow_cli.scenario.models import Scenario
 
 log = logging.getLogger(__name__)
@@ -175,14 +176,18 @@ class Guidance:
     followers : (N,) bool, the vehicles following a moving target: they
         keep the paper's law inside guidance.goal_zone too (followers of one
         target settle around it by their sources; None: no followers).
+    progress : progress(stage, done, total) hears a cold coupled or scale
+        set-up's stages (flow.hierarchical.Progress); None: nothing.
 
     Attributes: method (the solver in use: "exact", "coupled" or "scale"),
-    solver (the PanelSolver of all panels; None in the scale mode).
+    solver (the panels' solver: PanelSolver for exact, HierarchicalSolver for
+    coupled; None in the scale mode).
     """
 
     def __init__(self, triangles: np.ndarray, config: GuidanceConfig = GuidanceConfig(),
                  drone_radii: np.ndarray | None = None, *, dtype: type = np.float64,
-                 bodies: "Sequence[trimesh.Trimesh] | None" = None, followers: np.ndarray | None = None):
+                 bodies: "Sequence[trimesh.Trimesh] | None" = None, followers: np.ndarray | None = None,
+                 progress: "Progress | None" = None):
         self.config = config
         self._freestream = np.array(config.freestream, dtype=float)
         self._radii = None if drone_radii is None else np.ascontiguousarray(drone_radii, dtype=float).reshape(-1)
@@ -197,7 +202,7 @@ class Guidance:
         self.method = solver_method(config, len(panels)) if len(panels) else "exact"
         self._response = None
         if len(panels):
-            self._response = cached_response(tri, config, self.method, dtype)
+            self._response = cached_response(tri, config, self.method, dtype, progress)
         self.solver = None if self._response is None else self._response.solver
         compiled_kernels()                      # compiled (or loaded) now: the set-up, not a first step, pays
         self._cos_stall = np.cos(np.radians(config.stall_angle_deg))
@@ -209,10 +214,12 @@ class Guidance:
                   "on" if config.ground else "off")
 
     @classmethod
-    def from_scenario(cls, scenario: "Scenario", grown: Sequence | None = None) -> "Guidance":
+    def from_scenario(cls, scenario: "Scenario", grown: Sequence | None = None,
+                      progress: "Progress | None" = None) -> "Guidance":
         """The guidance law of a scenario: its buildings' meshes, its drones' radii, its ``guidance:``.
 
-        ``grown`` are its buildings grown by the standoff (``Scene.guidance_meshes``), meshed here if None.
+        ``grown`` are its buildings grown by the standoff (``Scene.guidance_meshes``), meshed here if None;
+        ``progress(stage, done, total)`` hears the set-up's stages (flow.hierarchical.Progress).
         """
         from pgflow_cli.geometry import scene_meshes
 
@@ -220,7 +227,8 @@ class Guidance:
         triangles = (np.concatenate([m.mesh.triangles for m in meshes]) if meshes
                      else np.zeros((0, 3, 3)))
         return cls(triangles, scenario.guidance, np.array([d.radius for d in scenario.drones]),
-                   bodies=[m.mesh for m in meshes], followers=np.array([d.follow is not None for d in scenario.drones]))
+                   bodies=[m.mesh for m in meshes], followers=np.array([d.follow is not None for d in scenario.drones]),
+                   progress=progress)
 
     def among(self, active: np.ndarray) -> "Guidance":
         """This law for the vehicles ``active`` (N,) bool only, in their order (their radii and goal zones).

@@ -198,7 +198,7 @@ class ScaleResponse:
 
     method = "scale"
 
-    def __init__(self, triangles: np.ndarray, config: GuidanceConfig):
+    def __init__(self, triangles: np.ndarray, config: GuidanceConfig, progress: Progress | None = None):
         self.config = config
         self.solver = None
         labels = body_labels(triangles)
@@ -210,9 +210,12 @@ class ScaleResponse:
         cluster = cluster_of_body[labels]
         self.clusters = []
         self.boxes = np.empty((cluster.max() + 1, 2, 3))
-        for c in range(cluster.max() + 1):
+        count = cluster.max() + 1
+        for c in range(count):
             part = triangles[cluster == c]
-            self.clusters.append(CoupledResponse(part, config, SCALE_FAR_FACTOR))
+            told = None if progress is None else (lambda stage, done, total, c=c:
+                                                  progress(f"cluster {c + 1}/{count}, {stage}", done, total))
+            self.clusters.append(CoupledResponse(part, config, SCALE_FAR_FACTOR, progress=told))
             self.boxes[c] = part.reshape(-1, 3).min(axis=0), part.reshape(-1, 3).max(axis=0)
         self.entries = sum(c.entries for c in self.clusters)
         self._freestream = np.array(config.freestream, dtype=float)
