@@ -18,7 +18,7 @@ import trimesh
 from pgflow_cli.bench import bench_scene
 from pgflow_cli.flow import FAR_FIELD_FACTOR, HierarchicalSolver, PanelSolver
 from pgflow_cli.flow.batched import body_labels
-from pgflow_cli.flow.hierarchical import TOLERANCE, _Assembler, panel_tree
+from pgflow_cli.flow.hierarchical import TOLERANCE, Assembler, panel_tree
 from pgflow_cli.guidance.responses import CoupledResponse
 from pgflow_cli.scenario.models import GuidanceConfig
 
@@ -54,7 +54,7 @@ def test_the_tree_solves_as_the_dense_lu_does(case, sphere, three_buildings):
     assert _relative(tree.solve(uniform), dense.solve(uniform)) < 10 * TOLERANCE
     # the algebra alone: a tree truncated at 1e-10 is the LU of the very matrix its blocks come from
     strict = HierarchicalSolver(triangles, ground=ground, leaf=128, tolerance=1e-10)
-    matrix = _Assembler(strict.panels.take(strict.order), ground, FAR_FIELD_FACTOR).block(
+    matrix = Assembler(strict.panels.take(strict.order), ground, FAR_FIELD_FACTOR).block(
         (0, len(strict)), (0, len(strict)), diagonal=True)
     expected = np.linalg.solve(matrix, rhs[:, strict.order].T).T
     assert _relative(strict.solve_rhs(rhs)[:, strict.order], expected) < 1e-8

@@ -132,7 +132,8 @@ class StraightLine:
 def test_a_flight_that_collides_exits_1_with_the_event_logged(monkeypatch, tmp_path):
     from pgflow_cli import guidance
 
-    monkeypatch.setattr(guidance.Guidance, "from_scenario", classmethod(lambda cls, scenario: StraightLine()))
+    monkeypatch.setattr(guidance.Guidance, "from_scenario",
+                        classmethod(lambda cls, scenario, *args, **kwargs: StraightLine()))
     # head-on along y = 2 through the hexagon, with no guidance to avoid it or each other
     result, folder = sim(tmp_path, "paper_s1_hexagon", "--duration", "30")
     assert result.exit_code == 1, result.output

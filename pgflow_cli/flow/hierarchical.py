@@ -184,8 +184,9 @@ def _norm_estimate(m: np.ndarray) -> float:
     return norm
 
 
-class _Assembler:
-    """Blocks of A (panels in tree order): the panels' own influence plus their ground images'."""
+class Assembler:
+    """Blocks of A for ``panels`` (in the order given: build_tree gives them in tree order): each panel's
+    influence plus, with ``ground``, its ground image's; far_factor as PanelSolver's (None: exact, numpy)."""
 
     def __init__(self, panels: Panels, ground: bool, far_factor: float | None):
         self.panels = panels
@@ -241,7 +242,7 @@ def build_tree(panels: Panels, labels: np.ndarray, *, ground: bool, far_factor: 
                progress: Progress | None = None) -> tuple[np.ndarray, _Node]:
     """(order, root): the factorization of A for ``panels`` (given order; ``labels`` their bodies)."""
     order, root = panel_tree(panels.centroids, labels, leaf)
-    assembler = _Assembler(panels.take(order), ground, far_factor)
+    assembler = Assembler(panels.take(order), ground, far_factor)
     nodes = _post_order(root)
     leaves = [node for node in nodes if node.children is None]
     rng = np.random.default_rng(0)                 # the randomized range finder, deterministic
