@@ -1,7 +1,7 @@
 """On-disk cache of expensive, deterministic build results (the guidance solver of a scene).
 
-Building a scene's solver (panel influence matrix, LU, inverse, compressed
-blocks) takes seconds; the result is fully determined by the building
+Building a scene's solver (the panel matrix's blocks and their tree
+factorization, or the dense inverse) takes up to seconds; the result is fully determined by the building
 triangles and a few config values. :func:`cached` stores it under
 
     cache_dir() / kind / key.npz

@@ -249,7 +249,7 @@ class Guidance:
 
     @property
     def inverse_entries(self) -> int:
-        """How many numbers of A^-T (dense, or its compressed blocks) each vehicle's right-hand side meets per step."""
+        """How many numbers of A^-T (dense, or the tree's float32 factors) a vehicle's right-hand side meets a step."""
         return 0 if self._response is None else self._response.entries
 
     # ------------------------------------------------------------------ flow
