@@ -171,3 +171,14 @@ def test_a_terminal_shows_the_stages_and_a_pipe_nothing():
         told("couplings", 3, 7)
     text = screen.getvalue()
     assert "building the guidance" in text and "couplings" in text and "3/7" in text
+
+
+def test_a_cached_factorization_is_keyed_by_who_assembled_it(monkeypatch, three_buildings):
+    from pgflow_cli.guidance.build import response_key
+
+    config = GuidanceConfig()
+    compiled = response_key(three_buildings, config, "coupled", np.float64)
+    with monkeypatch.context() as patch:
+        patch.setenv("PGFLOW_JIT", "off")
+        in_numpy = response_key(three_buildings, config, "coupled", np.float64)
+    assert compiled != in_numpy and compiled == response_key(three_buildings, config, "coupled", np.float64)

@@ -20,6 +20,7 @@ import scipy
 
 from pgflow_cli import flow
 from pgflow_cli.cache import cached, digest, source_digest
+from pgflow_cli.flow.jit import compiled_kernels
 from pgflow_cli.guidance.responses import CoupledResponse, ExactResponse, ScaleResponse
 
 if TYPE_CHECKING:
@@ -72,9 +73,13 @@ def response_key(triangles: np.ndarray, config: GuidanceConfig, method: str, dty
     """The cache key of a response: everything the build reads.
 
     The triangles, the whole guidance config, the method and dtype, the
-    numerics' source and scipy's version (its LAPACK factors the matrix).
+    numerics' source, scipy's version (its LAPACK factors the matrix) and
+    whether numba assembles the matrix (its kernel and numpy's may differ in
+    the last digits, and by a tier's rule for a pair at a tier's boundary).
     """
-    return digest(triangles, config.model_dump_json(), method, np.dtype(dtype).str, scipy.__version__, code_digest())
+    assembler = "numba" if compiled_kernels() is not None else "numpy"
+    return digest(triangles, config.model_dump_json(), method, np.dtype(dtype).str, scipy.__version__, code_digest(),
+                  assembler)
 
 
 def cached_response(triangles: np.ndarray, config: GuidanceConfig, method: str, dtype: type,
