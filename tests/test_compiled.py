@@ -278,3 +278,42 @@ def test_warm_up_compiles_the_types_a_step_uses(scene, solver):
     near_wall = guidance.solver.centroids[:3] + 0.02 * guidance.solver.normals[:3]      # inside the guard
     guidance.commands(near_wall, goals)
     assert [len(k.signatures) for k in kernels] == before
+
+
+def test_in_threads_covers_every_row_once_and_raises_a_parts_error():
+    import os
+    import signal
+    import threading
+
+    from pgflow_cli.flow.jit import in_threads, thread_count
+
+    seen, lock = [], threading.Lock()
+
+    def record(first, last):
+        with lock:
+            seen.append((first, last, threading.current_thread().name))
+
+    in_threads(100, record, 10)
+    spans = sorted((first, last) for first, last, _ in seen)
+    assert spans[0][0] == 0 and spans[-1][1] == 100 and all(a[1] == b[0] for a, b in zip(spans, spans[1:]))
+    assert len(spans) == min(thread_count(), 10)
+    seen.clear()
+    in_threads(5, record, 10)                              # too few rows to split: one call, in this thread
+    assert seen == [(0, 5, threading.current_thread().name)]
+
+    def fail_late(first, last):
+        if first > 0:
+            raise ArithmeticError("part")
+
+    if thread_count() > 1:
+        with pytest.raises(ArithmeticError, match="part"):
+            in_threads(100, fail_late, 10)
+    # a forked child (the tests' fuzzer forks) starts workers of its own: the parent's do not exist there
+    pid = os.fork()
+    if pid == 0:
+        signal.alarm(20)                                   # a hang ends the child, and fails the test
+        done = []
+        in_threads(100, lambda first, last: done.append(last - first), 10)
+        os._exit(0 if sum(done) == 100 else 1)
+    _, status = os.waitpid(pid, 0)
+    assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0

@@ -142,7 +142,9 @@ def test_the_set_up_tells_its_stages_with_counts(three_buildings):
     Guidance(three_buildings, GuidanceConfig(solver="coupled", exact_panels=0),
              progress=lambda stage, done, total: heard.append((stage, done, total)))
     stages = [stage for stage, _, _ in heard]
-    assert stages[0] == "leaves" and stages[-1] == "couplings" and set(stages) == {"leaves", "couplings"}
+    # three small buildings: the tree, then A^-T's blocks (flow.blocks) for the step
+    assert stages[0] == "leaves" and stages[-1] == "blocks" and set(stages) == {"leaves", "couplings", "blocks"}
+    assert [(done, total) for s, done, total in heard if s == "blocks"] == [(0, 1), (1, 1)]
     for stage in ("leaves", "couplings"):
         counts = [(done, total) for s, done, total in heard if s == stage]
         assert [done for done, _ in counts] == list(range(1, len(counts) + 1))
@@ -182,3 +184,27 @@ def test_a_cached_factorization_is_keyed_by_who_assembled_it(monkeypatch, three_
         patch.setenv("PGFLOW_JIT", "off")
         in_numpy = response_key(three_buildings, config, "coupled", np.float64)
     assert compiled != in_numpy and compiled == response_key(three_buildings, config, "coupled", np.float64)
+
+
+def test_several_small_buildings_step_through_a_inverse_blocks(monkeypatch, three_buildings):
+    from pgflow_cli.flow.blocks import BLOCK_BODY_PANELS, CompressedInverse, block_form_suits, panel_blocks
+
+    tree = HierarchicalSolver(three_buildings, ground=True)
+    assert block_form_suits(tree.bodies)                                   # three buildings of ~200 panels
+    assert not block_form_suits(np.zeros(len(three_buildings), dtype=int))  # one body: the tree's own form
+    assert not block_form_suits(np.repeat([0, 1], BLOCK_BODY_PANELS + 1))   # a body too large to block
+    inverse_t = tree.inverse_transpose()
+    dense = PanelSolver(three_buildings, ground=True).inverse_transpose()
+    assert _relative(inverse_t.astype(float), dense) < 10 * TOLERANCE
+    blocks = CompressedInverse(inverse_t, panel_blocks(tree.triangles))
+    rhs = np.random.default_rng(2).normal(size=(24, len(tree)))
+    expected = (rhs @ dense)[:, blocks.order]
+    assert _relative(blocks.apply(rhs[:, blocks.order].astype(np.float32)), expected) < 10 * TOLERANCE
+    assert _relative(blocks.apply(rhs[:3, blocks.order].astype(np.float32)), expected[:3]) < 10 * TOLERANCE
+    with monkeypatch.context() as patch:
+        patch.setenv("PGFLOW_JIT", "off")
+        assert _relative(blocks.apply(rhs[:3, blocks.order].astype(np.float32)), expected[:3]) < 10 * TOLERANCE
+    # between buildings a few directions each: fewer numbers than the tree's own form, which a step reads
+    assert blocks.stored < tree.inverse().stored
+    response = CoupledResponse(three_buildings, GuidanceConfig(solver="coupled"))
+    assert isinstance(response.inverse, CompressedInverse)

@@ -9,6 +9,8 @@ Fluid convention throughout: a positive source pushes flow away from itself.
 * solver -- PanelSolver: assemble, factorize once, solve many onsets (dense);
 * hierarchical -- HierarchicalSolver: the same without a dense matrix (nested
   low-rank updates), and its float32 per-step inverse;
+* blocks -- the other per-step form, A^-T in blocks (dense per building,
+  low-rank between them), for scenes of several small buildings;
 * batched -- the float32 per-step fast path (point influences, panel field)
   for many vehicles at once;
 * compiled, compiled_guidance -- numba twins of the per-step hot paths for a

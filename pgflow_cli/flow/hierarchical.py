@@ -144,10 +144,10 @@ def _post_order(root: _Node) -> list[_Node]:
     return out
 
 
-def _low_rank(block: np.ndarray, threshold: float, rng: np.random.Generator,
-              rank_guess: int = _RANK_GUESS) -> tuple[np.ndarray, np.ndarray]:
-    """(left (p, r), right (r, q)), left @ right within ``threshold`` (2-norm) of block; dense as one factor
-    where no rank below min(p, q) / 2 holds it.
+def low_rank(block: np.ndarray, threshold: float, rng: np.random.Generator,
+             rank_guess: int = _RANK_GUESS) -> tuple[np.ndarray, np.ndarray] | None:
+    """(left (p, r), right (r, q)), left @ right within ``threshold`` (2-norm) of block; None where no rank
+    below min(p, q) / 2 holds it (the block itself is then the cheaper form).
 
     A randomized range finder: a sample of rank_guess plus oversampling
     columns, grown (by as many again, the earlier products kept) until its
@@ -164,16 +164,28 @@ def _low_rank(block: np.ndarray, threshold: float, rng: np.random.Generator,
         values, vectors = np.linalg.eigh(projected @ projected.T)     # ascending: squared singular values
         if width >= min(p, q) or values[0] <= threshold ** 2:
             break
+        if width >= min(p, q) / 2 + _OVERSAMPLING:   # its rank is past half: not worth factoring
+            return None
         extra = min(width, min(p, q) - width)
         sample = np.concatenate([sample, block @ rng.standard_normal((q, extra))], axis=1)
         width += extra
     keep = vectors[:, values > threshold ** 2]
-    if keep.shape[1] >= min(p, q) / 2:             # not worth factoring: keep the block itself
-        return (block, np.eye(q)) if q <= p else (np.eye(p), block)
+    if keep.shape[1] >= min(p, q) / 2:             # not worth factoring
+        return None
     return basis @ keep, keep.T @ projected
 
 
-def _norm_estimate(m: np.ndarray) -> float:
+def _coupling(block: np.ndarray, threshold: float, rng: np.random.Generator,
+              rank_guess: int) -> tuple[np.ndarray, np.ndarray]:
+    """A node's coupling as two factors: :func:`low_rank`'s, or the block itself beside an identity."""
+    factors = low_rank(block, threshold, rng, rank_guess)
+    if factors is not None:
+        return factors
+    p, q = block.shape
+    return (block, np.eye(q)) if q <= p else (np.eye(p), block)
+
+
+def norm_estimate(m: np.ndarray) -> float:
     """The 2-norm of a square matrix by power iteration on m^T m from a fixed start."""
     v = np.ones(len(m)) / np.sqrt(len(m))
     norm = 0.0
@@ -249,7 +261,7 @@ def build_tree(panels: Panels, labels: np.ndarray, *, ground: bool, far_factor: 
     scale = 0.0
     for done, node in enumerate(leaves):
         block = assembler.block((node.start, node.stop), (node.start, node.stop), diagonal=True)
-        scale = max(scale, _norm_estimate(block))
+        scale = max(scale, norm_estimate(block))
         node.leaf_inverse_t = np.ascontiguousarray(np.linalg.inv(block).T)
         if progress:
             progress("leaves", done + 1, len(leaves))
@@ -260,8 +272,8 @@ def build_tree(panels: Panels, labels: np.ndarray, *, ground: bool, far_factor: 
         span_1, span_2 = (first.start, first.stop), (second.start, second.stop)
         # a node's couplings have about 1 to 2 times its halves' ranks (measured): a guess that rarely resamples
         guess = max([_RANK_GUESS] + [int(1.5 * max(c.extra["ranks"])) for c in node.children if c.children])
-        p1, q2t = _low_rank(assembler.block(span_1, span_2), threshold, rng, guess)   # A_12 ~ P_1 Q_2^T
-        p2, q1t = _low_rank(assembler.block(span_2, span_1), threshold, rng, guess)   # A_21 ~ P_2 Q_1^T
+        p1, q2t = _coupling(assembler.block(span_1, span_2), threshold, rng, guess)   # A_12 ~ P_1 Q_2^T
+        p2, q1t = _coupling(assembler.block(span_2, span_1), threshold, rng, guess)   # A_21 ~ P_2 Q_1^T
         w1t, w2t = _solve(first, p1.T), _solve(second, p2.T)                          # (A_1^-1 P_1)^T, ...
         ra, rb = len(p1.T), len(p2.T)
         s = np.eye(ra + rb)
@@ -348,16 +360,17 @@ class HierarchicalSolver(PanelGeometry):
     """flow.solver.PanelSolver's densities without its dense matrix: the tree factorization (float64).
 
     triangles, ground, far_factor as PanelSolver's (far_factor None: the
-    exact kernel everywhere, in numpy); labels (n,) the body of each
-    triangle (None: found from shared vertices); progress as build_tree's.
+    exact kernel everywhere, in numpy); progress as build_tree's.
+    Attributes besides PanelGeometry's: bodies (n,) each panel's body (by
+    shared vertices), order (the tree's panel order), ranks (each node's two).
     """
 
     def __init__(self, triangles: np.ndarray, *, ground: bool = False,
                  far_factor: float | None = FAR_FIELD_FACTOR, tolerance: float = TOLERANCE,
                  leaf: int = LEAF_PANELS, progress: Progress | None = None):
         super().__init__(triangles, ground=ground, far_factor=far_factor)
-        labels = body_labels(self.panels.vertices)
-        self.order, self._root = build_tree(self.panels, labels, ground=self.ground, far_factor=far_factor,
+        self.bodies = body_labels(self.panels.vertices)
+        self.order, self._root = build_tree(self.panels, self.bodies, ground=self.ground, far_factor=far_factor,
                                             tolerance=tolerance, leaf=leaf, progress=progress)
         self.ranks = [node.extra["ranks"] for node in _post_order(self._root) if node.children is not None]
         log.debug("hierarchical solve: %d panels, %d leaves, largest coupling rank %d", len(self),
@@ -367,7 +380,7 @@ class HierarchicalSolver(PanelGeometry):
     def solve_rhs(self, rhs: np.ndarray) -> np.ndarray:
         """Densities for right-hand sides: rhs (n,) or (k, n) -> sigma (n,) or (k, n), m/s (float64)."""
         if self._root is None:
-            raise RuntimeError("the float64 factorization was released by inverse()")
+            raise RuntimeError("the float64 factorization was released")
         rhs = np.asarray(rhs, dtype=float)
         n = len(self)
         if rhs.shape[-1] != n or rhs.ndim not in (1, 2):
@@ -377,12 +390,33 @@ class HierarchicalSolver(PanelGeometry):
         out[:, self.order] = _solve(self._root, rows[:, self.order])
         return out[0] if rhs.ndim == 1 else out
 
+    def inverse_transpose(self, chunk: int = 512) -> np.ndarray:
+        """(n, n) float32 A^-T in the panels' given order, from the tree's float32 form, ``chunk`` rows a solve.
+
+        About 0.3 n^3 flops (the factors hold about 15 % of n^2 numbers), not the dense path's 8/3 n^3;
+        float32 keeps about 1e-6 of it, far below the truncation.
+        """
+        program = self.inverse()
+        n = len(self)
+        rank = np.empty(n, dtype=np.intp)
+        rank[self.order] = np.arange(n)                                  # panel -> its place in the tree
+        out = np.empty((n, n), dtype=SINGLE)
+        for start in range(0, n, chunk):
+            rows = np.zeros((min(chunk, n - start), n), dtype=SINGLE)
+            rows[np.arange(len(rows)), rank[start:start + len(rows)]] = 1.0
+            out[start:start + len(rows), self.order] = program.apply(rows)
+        return out
+
     def inverse(self, release: bool = False) -> HierarchicalInverse:
-        """The per-step float32 form of the factorization (tree order); ``release`` drops the float64 one
-        (half the memory, and of a cached response), after which :meth:`solve_rhs` raises RuntimeError."""
+        """The per-step float32 form of the factorization (tree order); ``release``: then :meth:`release`."""
         if self._root is None:
-            raise RuntimeError("the float64 factorization was released by inverse()")
+            raise RuntimeError("the float64 factorization was released")
         inverse = HierarchicalInverse(self.order, self._root)
         if release:
-            self._root = None
+            self.release()
         return inverse
+
+    def release(self) -> None:
+        """Drop the float64 factorization (half the memory, and of a cached response): :meth:`solve_rhs`,
+        :meth:`inverse_transpose` and :meth:`inverse` then raise RuntimeError."""
+        self._root = None

@@ -5,8 +5,8 @@ users can switch the kernels off at any time); :func:`load_compiled`
 imports and warms the kernels at most once per process. The fast paths of
 flow.batched, and guidance, ask here before each call of a kernel.
 :func:`in_threads` splits a kernel's rows between threads: the kernels
-release the GIL, and plain threads, started per call, survive a fork
-(numba's OpenMP threads would not).
+release the GIL, and plain worker threads, forgotten by a forked child (which
+starts its own), survive a fork (numba's OpenMP threads would not).
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import functools
 import logging
 import os
 import threading
+from concurrent.futures import ThreadPoolExecutor, wait
 from typing import Callable
 
 log = logging.getLogger(__name__)
@@ -55,8 +56,30 @@ def thread_count() -> int:
     return max(1, min(MAX_THREADS, cores))
 
 
+_pool: ThreadPoolExecutor | None = None
+_pool_lock = threading.Lock()
+
+
+def _workers() -> ThreadPoolExecutor:
+    """The process's worker threads for :func:`in_threads` (thread_count() - 1 of them, started on first use)."""
+    global _pool
+    with _pool_lock:
+        if _pool is None:
+            _pool = ThreadPoolExecutor(max_workers=thread_count() - 1, thread_name_prefix="pgflow-kernel")
+        return _pool
+
+
+def _forget_workers() -> None:
+    """In a forked child: the parent's worker threads do not exist there; the first use starts new ones."""
+    global _pool, _pool_lock
+    _pool, _pool_lock = None, threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_workers)
+
+
 def in_threads(count: int, work: Callable[[int, int], None], minimum: int) -> None:
-    """work(start, stop) over rows [0, count), split into one part per thread (this one and fresh ones).
+    """work(start, stop) over rows [0, count), split into one part per thread (this one and the workers').
 
     ``work`` must release the GIL (a nogil kernel) and write only its own
     rows. Fewer than ``minimum`` rows a part: fewer parts (one call below it).
@@ -67,19 +90,10 @@ def in_threads(count: int, work: Callable[[int, int], None], minimum: int) -> No
         work(0, count)
         return
     bounds = [count * k // parts for k in range(parts + 1)]
-    failures: list[BaseException] = []
-
-    def part(k: int) -> None:
-        try:
-            work(bounds[k], bounds[k + 1])
-        except BaseException as error:          # raised again in the calling thread
-            failures.append(error)
-
-    threads = [threading.Thread(target=part, args=(k,), daemon=True) for k in range(1, parts)]
-    for thread in threads:
-        thread.start()
-    part(0)
-    for thread in threads:
-        thread.join()
-    if failures:
-        raise failures[0]
+    futures = [_workers().submit(work, bounds[k], bounds[k + 1]) for k in range(1, parts)]
+    try:
+        work(bounds[0], bounds[1])
+    finally:
+        wait(futures)
+    for future in futures:
+        future.result()                                  # a part's exception, raised here

@@ -10,7 +10,9 @@ how it is computed (the physics is the same):
   the exact kernel: the paper's algorithm batched, equal to it to round-off;
 - :class:`CoupledResponse` (``coupled``): every building coupled with every
   other; A^-1 as nested low-rank updates (flow.hierarchical: no dense
-  matrix, float32 per step), the right-hand sides and the flow at the vehicles as
+  matrix), per step in float32 either as that tree or, for several small
+  buildings, as A^-T's blocks (flow.blocks: ranks of a few between
+  buildings, a smaller product), the right-hand sides and the flow at the vehicles as
   float32 matrix products with three Gauss points per panel (exact kernel
   close to a panel): within 0.01 degree of exact;
 - :class:`ScaleResponse` (``scale``): buildings closer than
@@ -37,6 +39,7 @@ import scipy.sparse.csgraph
 from pgflow_cli.flow import (FAR_FIELD_FACTOR, FOUR_PI, HierarchicalSolver, PanelSolver, Panels, ground_images,
                              point_source_normal_influence)
 from pgflow_cli.flow.batched import SINGLE, NearPairs, PanelField, PointInfluence, body_labels, compiled_kernels
+from pgflow_cli.flow.blocks import CompressedInverse, block_form_suits, panel_blocks
 from pgflow_cli.flow.hierarchical import Progress
 from pgflow_cli.geometry.clearance import box_distance as numpy_box_distance
 
@@ -126,14 +129,22 @@ class CoupledResponse:
         self.config = config
         self.solver = HierarchicalSolver(triangles, ground=config.ground, progress=progress)
         solver = self.solver
-        order = solver.order                                                 # everything below in tree order
+        if block_form_suits(solver.bodies):        # several small buildings: A^-T's blocks are the smaller form
+            if progress:
+                progress("blocks", 0, 1)
+            self.inverse = CompressedInverse(solver.inverse_transpose(), panel_blocks(solver.triangles))
+            if progress:
+                progress("blocks", 1, 1)
+        else:
+            self.inverse = solver.inverse()
+        order = self.inverse.order                                      # everything below in the inverse's order
         self._freestream = np.array(config.freestream, dtype=float)
         self._freestream_sigma = solver.solve_rhs(-(solver.normals @ self._freestream))[order].astype(SINGLE)
         uniform = np.zeros((3, len(solver), 3))
         uniform[0, :, 0] = uniform[1, :, 1] = uniform[2, :, 2] = 1.0
         response = solver.solve(uniform)                                           # (3, n) east, north, up
         self.lateral_sigma = response[:2, order].astype(SINGLE)
-        self.inverse = solver.inverse(release=True)                     # the float64 factors are not kept
+        solver.release()                                                # the float64 factors are not kept
         self.entries = self.inverse.stored
         panels = solver.panels.take(order)
         self.origin = np.append(solver.centroids[:, :2].mean(axis=0), 0.0)    # z = 0 keeps images exact mirrors
