@@ -104,9 +104,9 @@ def test_check_prints_the_set_up_estimate_for_the_panels_guidance_solves(tmp_pat
     assert result.exit_code == 0, result.output
     text = " ".join(result.output.split())
     assert "(panel size 0.2 m); its set-up takes about 1 s and" in text, text
-    # the fit reproduces what pgflow bench --setup measured (2184 panels: 0.7 s, 30 MiB; 5628: 1.5 s, 128 MiB;
-    # 20736: 16.5 s, 1187 MiB)
-    for panels, seconds, mib in ((2184, 0.7, 30), (5628, 1.5, 128), (20736, 16.5, 1187)):
+    # the fit reproduces what pgflow bench --setup measured (2184 panels: 0.6 s, 30 MiB; 5628: 1.1 s, 128 MiB;
+    # 20736: 10.7 s, 1137 MiB)
+    for panels, seconds, mib in ((2184, 0.6, 30), (5628, 1.1, 128), (20736, 10.7, 1137)):
         estimate_s, estimate_bytes = setup_estimate(panels)
         assert estimate_s == pytest.approx(seconds, rel=0.2) and estimate_bytes / 2**20 == pytest.approx(mib, rel=0.2)
 

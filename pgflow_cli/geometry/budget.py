@@ -13,8 +13,8 @@ The limits: :data:`MAX_MESH_PANELS` for the buildings' own meshes (clearance
 and contacts: meshing 66 000 triangles takes ~6 s here), and
 :data:`MAX_GUIDANCE_PANELS` for the grown bodies guidance solves for (its
 set-up, flow.hierarchical, holds one coupling of half the panels at a time: measured
-16.8 s and 1.5 GiB at 20 736 panels on this 2-core machine, so 25 000 stays within
-30 s and 4 GiB: guidance.build.setup_estimate).
+10 to 18 s and 1.1 to 1.5 GiB at 20 736 panels on this 2-core machine, so 25 000
+stays within 30 s and 4 GiB: guidance.build.setup_estimate).
 """
 
 from __future__ import annotations

@@ -30,11 +30,12 @@ if TYPE_CHECKING:
 
 #: The cold set-up of n panels (coupled or scale solve, flow.hierarchical) takes about FIXED + PER_N2 n^2
 #: seconds and FIXED_BYTES + BYTES_PER_N2 n^2 bytes at its peak: fitted to ``pgflow bench --setup`` on the
-#: shared 2-core host (one block: 2184 panels 0.7 s, 30 MiB; 5628: 1.4-1.7 s, 128-145 MiB; 20736: 15.4-18.0 s,
-#: 1137-1237 MiB; load 1.0-2.0): the assembly of every block and the largest couplings' range finders go as
-#: n^2; the factors, a few percent of n^2 numbers, stay below the largest coupling (a quarter of n^2).
+#: shared 2-core host (one block: 2184 panels 0.6-0.7 s, 30 MiB; 5628: 1.1 s, 128 MiB; 20736: 10.1-11.4 s,
+#: 1137 MiB; load 1.3-1.5): the assembly of every block and the largest couplings' range finders go as n^2;
+#: the factors, a few percent of n^2 numbers, stay below the largest coupling (a quarter of n^2). Several
+#: small buildings cost up to 2 s more (flow.blocks: ten boxes, 5340 panels, 2.3-2.5 s and 300 MiB).
 SETUP_FIXED_S = 0.5
-SETUP_S_PER_N2 = 3.7e-8
+SETUP_S_PER_N2 = 2.4e-8
 SETUP_FIXED_BYTES = 20 * 2**20
 SETUP_BYTES_PER_N2 = 2.8
 
