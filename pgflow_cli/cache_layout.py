@@ -53,15 +53,24 @@ def _attributes(obj: object) -> dict[str, object]:
     return values
 
 
-def to_layout(obj: object, arrays: list[np.ndarray]) -> object:
-    """The layout of ``obj`` (JSON-ready); its arrays are appended to ``arrays``.  LayoutError if it has none."""
+def to_layout(obj: object, arrays: list[np.ndarray], _shared: dict | None = None) -> object:
+    """The layout of ``obj`` (JSON-ready); its arrays are appended to ``arrays``.  LayoutError if it has none.
+
+    An array the object holds in several places is stored once, and comes back as one array held in those
+    places (a solver's factors and the tuple of them a compiled kernel is handed, say).
+    """
+    shared = {} if _shared is None else _shared       # id(array) -> (its index, the array: kept alive meanwhile)
     if obj is None or isinstance(obj, bool):
         return obj
+    if isinstance(obj, np.ndarray) and id(obj) in shared:
+        return {"a": shared[id(obj)][0]}
     if isinstance(obj, (np.ndarray, np.generic)):
         array = np.asarray(obj)
         if array.dtype.kind not in "biufc":
             raise LayoutError(f"cannot lay out an array of dtype {array.dtype}")
         arrays.append(array if array.flags.c_contiguous else array.copy(order="C"))   # 0-d stays 0-d
+        if isinstance(obj, np.ndarray):
+            shared[id(obj)] = (len(arrays) - 1, obj)
         return {"a" if isinstance(obj, np.ndarray) else "g": len(arrays) - 1}
     if isinstance(obj, int):
         return {"i": str(obj)}
@@ -73,15 +82,16 @@ def to_layout(obj: object, arrays: list[np.ndarray]) -> object:
         arrays.append(np.frombuffer(bytes(obj), dtype=np.uint8))
         return {"y": len(arrays) - 1}
     if isinstance(obj, (tuple, list)):
-        return {"t" if isinstance(obj, tuple) else "l": [to_layout(item, arrays) for item in obj]}
+        return {"t" if isinstance(obj, tuple) else "l": [to_layout(item, arrays, shared) for item in obj]}
     if isinstance(obj, dict):
-        return {"d": [[to_layout(k, arrays), to_layout(v, arrays)] for k, v in obj.items()]}
+        return {"d": [[to_layout(k, arrays, shared), to_layout(v, arrays, shared)] for k, v in obj.items()]}
     cls = type(obj)
     if not cls.__module__.startswith(_OWN_PACKAGE):
         raise LayoutError(f"cannot lay out a {cls.__module__}.{cls.__qualname__}")
     if hasattr(cls, "model_validate"):   # a pydantic model: its fields, validated again when read
-        return {"m": _class_name(cls), "v": to_layout(obj.model_dump(), arrays)}
-    return {"o": _class_name(cls), "v": {name: to_layout(value, arrays) for name, value in _attributes(obj).items()}}
+        return {"m": _class_name(cls), "v": to_layout(obj.model_dump(), arrays, shared)}
+    return {"o": _class_name(cls),
+            "v": {name: to_layout(value, arrays, shared) for name, value in _attributes(obj).items()}}
 
 
 def from_layout(layout: object, arrays: dict[str, np.ndarray]) -> object:

@@ -99,6 +99,17 @@ def test_entries_are_numbers_only_npz_files(root):
     assert layout["format"] == cache.FORMAT_VERSION and layout["object"]["d"][4] == [{"s": "calls"}, {"i": "1"}]
 
 
+def test_an_array_held_twice_is_stored_once_and_comes_back_shared(root):
+    factors = np.arange(12.0).reshape(3, 4)
+    key = digest("shared")
+    cached(KIND, key, lambda: {"factors": factors, "kernel": (factors, factors.T, np.ones(2))})
+    with np.load(root / KIND / f"{key}.npz", allow_pickle=False) as entry:
+        assert sorted(entry.files) == ["a0", "a1", "a2", "layout"]      # factors once, its transpose, the ones
+    back = cached(KIND, key, lambda: pytest.fail("a hit builds nothing"))
+    assert back["kernel"][0] is back["factors"] and np.array_equal(back["factors"], factors)
+    np.testing.assert_array_equal(back["kernel"][1], factors.T)
+
+
 def test_bad_kind_or_key_is_refused(root):
     for kind, key in (("../up", "k"), ("a/b", "k"), ("", "k"), (KIND, ".hidden"), (KIND, "a/../b"), (KIND, "")):
         with pytest.raises(ValueError):

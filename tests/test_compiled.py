@@ -308,6 +308,10 @@ def test_in_threads_covers_every_row_once_and_raises_a_parts_error():
     if thread_count() > 1:
         with pytest.raises(ArithmeticError, match="part"):
             in_threads(100, fail_late, 10)
+    # a part that splits its own rows again runs them itself: a worker waiting on the workers would hang
+    inner = []
+    in_threads(100, lambda first, last: in_threads(last - first, lambda a, b: inner.append(b - a), 10), 10)
+    assert sum(inner) == 100
     # a forked child (the tests' fuzzer forks) starts workers of its own: the parent's do not exist there
     pid = os.fork()
     if pid == 0:

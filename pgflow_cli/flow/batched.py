@@ -35,8 +35,9 @@ SINGLE = np.float32
 _CHUNK_ELEMENTS = 1 << 15
 
 #: Up to this many points (vehicles) per call, and sources per right-hand
-#: side, the compiled kernels of flow.compiled do the work; above it the
-#: matrix products (BLAS) below are faster.
+#: side, the compiled right-hand sides and solve of flow.compiled do the
+#: work; above it the matrix products (BLAS) are faster. (The compiled field
+#: and unit influences serve any number of points.)
 COMPILED_ROWS = 16
 
 #: PanelField.velocity's compiled points are split between threads in parts of at least this many.
@@ -107,7 +108,7 @@ class PointInfluence:
 
         Compiled (float64 differences, split between threads) where numba is here, else numpy's float32.
         """
-        compiled = compiled_kernels()
+        compiled = compiled_kernels() if self.origin[2] == 0.0 else None   # it mirrors the shifted points
         if compiled is not None:
             shifted = np.ascontiguousarray(np.asarray(points, dtype=float).reshape(-1, 3) - self.origin)
             out = np.empty((len(shifted), self.count), dtype=SINGLE)

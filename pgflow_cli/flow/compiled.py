@@ -27,8 +27,10 @@ jit.compiled_kernels() gives has every kernel. Whatever a kernel here calls
 is in this file: numba's cache of a kernel is checked against its own
 file's source only.
 
-The flow kernels are used for at most batched.COMPILED_ROWS vehicles per
-call: for more, the numpy path's matrix products (BLAS) are faster.
+The right-hand sides, the solve and the coupled flow are used for at most
+batched.COMPILED_ROWS vehicles per call: for more, the numpy path's matrix
+products (BLAS) are faster. The Gauss-point field and the unit influences
+serve any number, their rows split between threads (jit.in_threads).
 jit.compiled_kernels() gives this module, or None where the environment
 says PGFLOW_JIT=off or numba is missing: every step then runs in numpy.
 
@@ -173,7 +175,10 @@ def normal_influence(rows, columns, targets, target_normals, gauss, far_sq, exac
     targets (3, m), unit normals target_normals (3, m)) and of the sources
     (their Panels.layout, and gauss (3 Gauss points, 3, s) float); a pair
     farther than far_sq panel radii squared is a point source, one within
-    exact_sq the exact kernel, between them three Gauss-point sources. Each
+    exact_sq the exact kernel, between them three Gauss-point sources (the
+    tiers as numpy's, but a pair exactly on a tier's boundary, which regular
+    meshes have, may take the other rule: numpy's distances come from a
+    matrix product, these from direct differences). Each
     row is first filled as point sources in one branch-free (vectorised)
     pass, then its close pairs redone. Serial and free of the GIL: callers
     split the rows between threads (jit.in_threads; numba's own threads

@@ -146,14 +146,17 @@ def _post_order(root: _Node) -> list[_Node]:
 
 def low_rank(block: np.ndarray, threshold: float, rng: np.random.Generator,
              rank_guess: int = _RANK_GUESS) -> tuple[np.ndarray, np.ndarray] | None:
-    """(left (p, r), right (r, q)), left @ right within ``threshold`` (2-norm) of block; None where no rank
+    """(left (p, r), right (r, q)), left @ right about ``threshold`` (2-norm) from block; None where no rank
     below min(p, q) / 2 holds it (the block itself is then the cheaper form).
 
     A randomized range finder: a sample of rank_guess plus oversampling
     columns, grown (by as many again, the earlier products kept) until its
     smallest singular value is below the threshold. The singular values
     come from the small Gram matrix of the projected block (an eigenproblem
-    of the sample's size, not an SVD of the block's width).
+    of the sample's size, not an SVD of the block's width). No power
+    iteration: the error is of the threshold's order, not below it
+    (measured: 1.1 to 2.8 times it on a sphere's couplings), which the
+    tests' 0.01-degree bound on the commands covers with a tenfold margin.
     """
     p, q = block.shape
     width = min(rank_guess + _OVERSAMPLING, p, q)
@@ -339,7 +342,8 @@ class HierarchicalInverse:
         return self._products(np.asarray(rhs, dtype=SINGLE))
 
     def _products(self, rhs: np.ndarray) -> np.ndarray:
-        """The program in numpy for rhs (k, n) float32."""
+        """The program in numpy for rhs (k, n) float32: a product into a slot no earlier one wrote (a leaf's
+        rows, a node's low-rank columns: the program writes each once) is stored, into one written is added."""
         # transposed (panels x right-hand sides): every slice a product reads or writes is contiguous
         rhs_t = np.ascontiguousarray(rhs.T)
         low = np.empty((self.rank, len(rhs)), dtype=SINGLE)

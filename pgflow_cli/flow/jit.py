@@ -58,6 +58,11 @@ def thread_count() -> int:
 
 _pool: ThreadPoolExecutor | None = None
 _pool_lock = threading.Lock()
+_here = threading.local()              # .worker: this thread is one of the pool's
+
+
+def _mark_worker() -> None:
+    _here.worker = True
 
 
 def _workers() -> ThreadPoolExecutor:
@@ -65,7 +70,8 @@ def _workers() -> ThreadPoolExecutor:
     global _pool
     with _pool_lock:
         if _pool is None:
-            _pool = ThreadPoolExecutor(max_workers=thread_count() - 1, thread_name_prefix="pgflow-kernel")
+            _pool = ThreadPoolExecutor(max_workers=thread_count() - 1, thread_name_prefix="pgflow-kernel",
+                                       initializer=_mark_worker)
         return _pool
 
 
@@ -83,16 +89,24 @@ def in_threads(count: int, work: Callable[[int, int], None], minimum: int) -> No
 
     ``work`` must release the GIL (a nogil kernel) and write only its own
     rows. Fewer than ``minimum`` rows a part: fewer parts (one call below it).
-    An exception in a part is raised here, after every part has ended.
+    An exception in a part is raised here, after every part has ended. Called
+    from a worker itself, or once the interpreter is shutting down (no new
+    work is taken then), every part runs in the calling thread.
     """
     parts = max(1, min(thread_count(), count // max(minimum, 1)))
-    if parts == 1:
+    if parts == 1 or getattr(_here, "worker", False):   # a worker waiting on workers could wait for ever
         work(0, count)
         return
     bounds = [count * k // parts for k in range(parts + 1)]
-    futures = [_workers().submit(work, bounds[k], bounds[k + 1]) for k in range(1, parts)]
+    futures, here = [], [(0, 1)]
+    for k in range(1, parts):
+        try:
+            futures.append(_workers().submit(work, bounds[k], bounds[k + 1]))
+        except RuntimeError:                             # shutting down: this thread does the rest
+            here.append((k, k + 1))
     try:
-        work(bounds[0], bounds[1])
+        for first, last in here:
+            work(bounds[first], bounds[last])
     finally:
         wait(futures)
     for future in futures:

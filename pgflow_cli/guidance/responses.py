@@ -164,11 +164,11 @@ class CoupledResponse:
                                   config.ground and config.mirror_goals, self._freestream, self.origin,
                                   *self._influence.kernel_arrays, *self.inverse.kernel_arrays, self._freestream_sigma,
                                   *self.field.kernel_arrays)
-        log.debug("coupled solve: %d panels in %d leaves, %.0f %% of n^2 stored", len(solver),
+        log.debug("coupled solve: %d panels in %d blocks, %.0f %% of n^2 stored", len(solver),
                   len(self.inverse.bounds) - 1, 100.0 * self.inverse.stored / len(solver) ** 2)
 
     def sigma(self, onsets: Onsets) -> np.ndarray:
-        """(N, n) float32 densities, in block order, answering each vehicle's own onset."""
+        """(N, n) float32 densities, in the inverse's order, answering each vehicle's own onset."""
         cfg = self.config
         mirror_goals = cfg.ground and cfg.mirror_goals
         shared = onsets.shared_goals()
