@@ -107,8 +107,12 @@ def test_check_prints_the_set_up_estimate_for_the_panels_guidance_solves(tmp_pat
     # the fit reproduces what pgflow bench --setup measured (2184 panels: 0.6 s, 30 MiB; 5628: 1.1 s, 128 MiB;
     # 20736: 10.7 s, 1137 MiB)
     for panels, seconds, mib in ((2184, 0.6, 30), (5628, 1.1, 128), (20736, 10.7, 1137)):
-        estimate_s, estimate_bytes = setup_estimate(panels)
+        estimate_s, estimate_bytes = setup_estimate(panels, (panels,))
         assert estimate_s == pytest.approx(seconds, rel=0.2) and estimate_bytes / 2**20 == pytest.approx(mib, rel=0.2)
+    # ten boxes of 534 panels: the tree, then A^-T's blocks (2.3-2.5 s and 300 MiB measured)
+    estimate_s, estimate_bytes = setup_estimate(5340, (534,) * 10)
+    assert estimate_s == pytest.approx(2.4, rel=0.2) and estimate_bytes / 2**20 == pytest.approx(300, rel=0.2)
+    assert setup_estimate(5340, (534,) * 10)[0] > setup_estimate(5340, (5340,))[0] == setup_estimate(5340)[0]
 
 
 def test_the_guidance_stage_states_the_panels_and_the_estimate():
@@ -122,7 +126,7 @@ def test_the_guidance_stage_states_the_panels_and_the_estimate():
     assert text.startswith("building the guidance: ") and " panels, about " in text and "MiB" in text, text
     panels = int(text.split(": ")[1].split(" panels")[0].replace(",", ""))
     # 1746 grown faces, less the posts' bases on the ground
-    assert 1500 < panels < 1746 and f"about {setup_estimate(panels)[0]:.0f} s" in text
+    assert 1500 < panels < 1746 and f"about {setup_estimate(panels, scene.guidance_bodies)[0]:.0f} s" in text
     assert guidance_stage(dataclasses.replace(scene, guidance_meshes=())) == GUIDANCE_STAGE
 
 

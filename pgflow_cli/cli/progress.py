@@ -23,7 +23,7 @@ def guidance_stage(scene) -> str:
     panels = scene.guidance_panels
     if not panels:
         return GUIDANCE_STAGE
-    seconds, size = setup_estimate(panels)
+    seconds, size = setup_estimate(panels, scene.guidance_bodies)
     return (f"building the guidance: {panels:,} panels, about {seconds:.0f} s and {size / 2**20:.0f} MiB "
             f"(the first run also compiles numba, ~30 s)")
 

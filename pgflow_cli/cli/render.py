@@ -87,7 +87,7 @@ def scene_tables(scene) -> list:
                           f"{mesh.min_thickness:.3g}", panel, ", ".join(mesh.names[1:]) or "-")
     guidance_panels = scene.guidance_panels
     sizes = sorted({round(mesh.panel_size, 3) for mesh in scene.guidance_meshes}) or [0.0]
-    setup_s, setup_bytes = setup_estimate(guidance_panels)
+    setup_s, setup_bytes = setup_estimate(guidance_panels, scene.guidance_bodies)
     flow_panel = f"{sizes[0]:g}" if len(sizes) == 1 else f"{sizes[0]:g} to {sizes[-1]:g}"
     buildings.caption = (f"closed: the mesh is watertight; thin: its thinnest part; merged: the buildings "
                          f"joined into it. {sum(len(mesh.mesh.faces) for mesh in scene.meshes)} panels in all; "

@@ -19,6 +19,8 @@ cost more than the step saves).
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 
 from .batched import COMPILED_ROWS, SINGLE, body_labels
@@ -40,8 +42,12 @@ BLOCK_FORM_PANELS = 6000
 
 def block_form_suits(bodies: np.ndarray) -> bool:
     """Whether panels of these bodies (n,) (a label per panel) are solved per step in the block form."""
-    sizes = np.bincount(bodies)
-    return len(sizes) >= 2 and int(sizes.max()) <= BLOCK_BODY_PANELS and len(bodies) <= BLOCK_FORM_PANELS
+    return block_form_for(np.bincount(bodies).tolist())
+
+
+def block_form_for(sizes: Sequence[int]) -> bool:
+    """Whether bodies of these panel counts are solved per step in the block form (before meshing: estimates)."""
+    return len(sizes) >= 2 and max(sizes) <= BLOCK_BODY_PANELS and sum(sizes) <= BLOCK_FORM_PANELS
 
 
 def bisect(points: np.ndarray, index: np.ndarray, leaf: int) -> list[np.ndarray]:

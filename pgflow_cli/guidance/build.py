@@ -13,13 +13,14 @@ from __future__ import annotations
 import contextlib
 import functools
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 import scipy
 
 from pgflow_cli import flow
 from pgflow_cli.cache import cached, digest, source_digest
+from pgflow_cli.flow.blocks import block_form_for
 from pgflow_cli.flow.jit import compiled_kernels
 from pgflow_cli.guidance.responses import CoupledResponse, ExactResponse, ScaleResponse
 
@@ -39,11 +40,25 @@ SETUP_S_PER_N2 = 2.4e-8
 SETUP_FIXED_BYTES = 20 * 2**20
 SETUP_BYTES_PER_N2 = 2.8
 
+#: A^-T's blocks (flow.blocks) add BLOCKS_PER_N3 n^3 + BLOCKS_PER_N2 n^2 seconds (the tree's A^-T, then its
+#: compression) and peak at BLOCKS_BYTES_PER_N2 n^2 bytes (A^-T in float32, twice, and the factors): fitted to
+#: the ten boxes (5340 panels, 2.3-2.5 s in all and 300 MiB, against 1.1 s for the tree alone).
+SETUP_BLOCKS_S_PER_N3 = 5e-12
+SETUP_BLOCKS_S_PER_N2 = 1.5e-8
+SETUP_BLOCKS_BYTES_PER_N2 = 11.0
 
-def setup_estimate(panels: int) -> tuple[float, float]:
-    """(seconds, bytes): about what a cold guidance set-up of ``panels`` panels costs on a 2-core machine."""
+
+def setup_estimate(panels: int, bodies: Sequence[int] = ()) -> tuple[float, float]:
+    """(seconds, bytes): about what a cold guidance set-up of ``panels`` panels costs on a 2-core machine.
+
+    bodies : each body's panels, where known: several small ones also build A^-T's blocks (flow.blocks).
+    """
     n = float(panels)
-    return SETUP_FIXED_S + SETUP_S_PER_N2 * n**2, SETUP_FIXED_BYTES + SETUP_BYTES_PER_N2 * n**2
+    seconds, size = SETUP_FIXED_S + SETUP_S_PER_N2 * n**2, SETUP_FIXED_BYTES + SETUP_BYTES_PER_N2 * n**2
+    if bodies and block_form_for(bodies):
+        seconds += SETUP_BLOCKS_S_PER_N3 * n**3 + SETUP_BLOCKS_S_PER_N2 * n**2
+        size = max(size, SETUP_FIXED_BYTES + SETUP_BLOCKS_BYTES_PER_N2 * n**2)
+    return seconds, size
 
 
 def solver_method(config: GuidanceConfig, panels: int) -> str:

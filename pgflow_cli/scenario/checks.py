@@ -45,6 +45,11 @@ class Scene:
         """The panels guidance solves (:func:`solved_panels` of the grown bodies)."""
         return solved_panels(self.guidance_meshes, self.scenario.guidance.ground)
 
+    @property
+    def guidance_bodies(self) -> tuple[int, ...]:
+        """The panels guidance solves of each grown body, one count per mesh (they add up to guidance_panels)."""
+        return tuple(solved_panels((mesh,), self.scenario.guidance.ground) for mesh in self.guidance_meshes)
+
 
 def solved_panels(grown: Iterable[BuildingMesh], ground: bool) -> int:
     """How many panels Guidance solves for the grown bodies: their faces, less those on z = 0 when the ground is on.
