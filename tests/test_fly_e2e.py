@@ -53,6 +53,32 @@ def free_port(address: str) -> int:
         return probe.getsockname()[1]
 
 
+def rehearsal_scenario(path: Path, name: str, ips: dict[str, str], red: str, blue: str, *,
+                       fly: str, buildings: tuple[str, ...] = (), stream: str = "multicast: false") -> Path:
+    """Write ``path``: a two-drone loopback rehearsal at ``ips`` (server, local, red, blue) in a 6 x 6 m arena.
+
+    red, blue : each drone's ``start: ..., goals: ...``; fly : the fly block after its 0.5 s of
+    pre-flight mocap; buildings : their YAML flow mappings; stream : the mocap's multicast settings.
+    """
+    drones = "\n".join(f"  - {{name: {drone}, {where}, rigid_body: {body},\n"
+                        f"     tello: {{ip: {ips[drone]}, command_timeout_s: 0.3}}}}"
+                        for body, (drone, where) in enumerate((("red", red), ("blue", blue)), start=1))
+    placed = "".join(f"\n  - {building}" for building in buildings)
+    path.write_text(f"""
+name: {name}
+arena:
+  bounds: [[-3, -3, 0], [3, 3, 2.5]]
+  mocap: {{server: {ips['server']}, local: {ips['local']}, {stream}, up_axis: y}}
+guidance: {{rate_hz: 40, speed: 0.8, arrival_radius: 0.15, panel_size: 0.25, ground: true}}
+sim: {{land_speed_mps: 2.0}}
+fly: {{preflight_mocap_s: 0.5, {fly}}}
+{"buildings:" + placed if buildings else ""}
+drones:
+{drones}
+""")
+    return path
+
+
 def short_scenario(tmp_path: Path, ips: dict[str, str], *, multicast: bool = False,
                    round_trip: bool = False, fly: str = "") -> Path:
     """Paper scenario 1 in miniature: two drones crossing 3 m (not 8) past a hexagonal building.
@@ -64,24 +90,11 @@ def short_scenario(tmp_path: Path, ips: dict[str, str], *, multicast: bool = Fal
     stream = f"multicast: true, data_port: {free_port(ips['local'])}" if multicast else "multicast: false"
     red_goals = "[[1.5, 1, 1], [-1.5, 1, 1]]" if round_trip else "[[1.5, 1, 1]]"
     blue_goals = "[[-1.5, -1, 1], [1.5, -1, 1]]" if round_trip else "[[-1.5, -1, 1]]"
-    path = tmp_path / "short.yaml"
-    path.write_text(f"""
-name: short-hexagon
-arena:
-  bounds: [[-3, -3, 0], [3, 3, 2.5]]
-  mocap: {{server: {ips['server']}, local: {ips['local']}, {stream}, up_axis: y}}
-guidance: {{rate_hz: 40, speed: 0.8, arrival_radius: 0.15, panel_size: 0.25, ground: true}}
-sim: {{land_speed_mps: 2.0}}
-fly: {{preflight_mocap_s: 0.5, lost_landing_s: 1.0, duration_s: 40{', ' + fly if fly else ''}}}
-buildings:
-  - {{name: hex, shape: prism, sides: 6, radius: 0.3, height: 1.4, center: [0, 2.2, 0]}}
-drones:
-  - {{name: red, start: [-1.5, 1, 1], goals: {red_goals}, rigid_body: 1,
-     tello: {{ip: {ips['red']}, command_timeout_s: 0.3}}}}
-  - {{name: blue, start: [1.5, -1, 1], goals: {blue_goals}, rigid_body: 2,
-     tello: {{ip: {ips['blue']}, command_timeout_s: 0.3}}}}
-""")
-    return path
+    return rehearsal_scenario(tmp_path / "short.yaml", "short-hexagon", ips, f"start: [-1.5, 1, 1], goals: {red_goals}",
+                              f"start: [1.5, -1, 1], goals: {blue_goals}", stream=stream,
+                              fly="lost_landing_s: 1.0, duration_s: 40" + (", " + fly if fly else ""),
+                              buildings=("{name: hex, shape: prism, sides: 6, radius: 0.3, height: 1.4, "
+                                         "center: [0, 2.2, 0]}",))
 
 
 def pgflow(*args: str) -> list[str]:

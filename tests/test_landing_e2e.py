@@ -24,7 +24,8 @@ from pgflow_cli.landing import Footprints
 from pgflow_cli.logs import read_events, read_log
 from pgflow_cli.loop import State
 from pgflow_cli.scenario import load_scenario
-from test_fly_e2e import ROOT, TAKEOFF_S, TWIN, fly, only_log, pgflow, start_fly, state_codes, wait_until
+from test_fly_e2e import (ROOT, TAKEOFF_S, TWIN, fly, only_log, pgflow, rehearsal_scenario, start_fly,
+                          state_codes, wait_until)
 
 # blocks of five: .100 and .105, then .114 (.110 to .113 are the shipped loopback twin's)
 _next_block = itertools.chain(iter(range(100, 110, 5)), iter(range(114, 119, 5)))
@@ -38,22 +39,8 @@ def addresses() -> dict[str, str]:
 
 
 def scenario(tmp_path: Path, ips: dict[str, str], red: str, blue: str, building: str = HEX) -> Path:
-    path = tmp_path / "roof.yaml"
-    path.write_text(f"""
-name: roof-rehearsal
-arena:
-  bounds: [[-3, -3, 0], [3, 3, 2.5]]
-  mocap: {{server: {ips['server']}, local: {ips['local']}, multicast: false, up_axis: y}}
-guidance: {{rate_hz: 40, speed: 0.8, arrival_radius: 0.15, panel_size: 0.25, ground: true}}
-sim: {{land_speed_mps: 2.0}}
-fly: {{preflight_mocap_s: 0.5, lost_landing_s: 0.5, duration_s: 40}}
-buildings:
-  - {building}
-drones:
-  - {{name: red, {red}, rigid_body: 1, tello: {{ip: {ips['red']}, command_timeout_s: 0.3}}}}
-  - {{name: blue, {blue}, rigid_body: 2, tello: {{ip: {ips['blue']}, command_timeout_s: 0.3}}}}
-""")
-    return path
+    return rehearsal_scenario(tmp_path / "roof.yaml", "roof-rehearsal", ips, red, blue,
+                              fly="lost_landing_s: 0.5, duration_s: 40", buildings=(building,))
 
 
 def footprint_gap(path: Path, xy: np.ndarray) -> float:

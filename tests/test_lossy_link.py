@@ -13,7 +13,7 @@ from pathlib import Path
 
 from pgflow_cli.arena import ArenaFaults, VirtualArena
 from pgflow_cli.scenario import load_scenario
-from test_fly_e2e import TAKEOFF_S, fly, wait_until
+from test_fly_e2e import TAKEOFF_S, fly, rehearsal_scenario, wait_until
 
 IPS = {"server": "127.0.0.84", "local": "127.0.0.85", "red": "127.0.0.86", "blue": "127.0.0.87"}
 FLIGHTS, LOSS = 10, 0.2
@@ -22,22 +22,8 @@ FLIGHTS, LOSS = 10, 0.2
 def hop_scenario(folder: Path) -> Path:
     """Two drones, one 1.2 m hop each, no building: the link is what is tested."""
     folder.mkdir(parents=True, exist_ok=True)
-    path = folder / "hop.yaml"
-    path.write_text(f"""
-name: lossy-hop
-arena:
-  bounds: [[-3, -3, 0], [3, 3, 2.5]]
-  mocap: {{server: {IPS['server']}, local: {IPS['local']}, multicast: false, up_axis: y}}
-guidance: {{rate_hz: 40, speed: 0.8, arrival_radius: 0.15, panel_size: 0.25, ground: true}}
-sim: {{land_speed_mps: 2.0}}
-fly: {{preflight_mocap_s: 0.5, lost_landing_s: 2.0, duration_s: 30}}
-drones:
-  - {{name: red, start: [-0.6, 1, 1], goals: [[0.6, 1, 1]], rigid_body: 1,
-     tello: {{ip: {IPS['red']}, command_timeout_s: 0.3}}}}
-  - {{name: blue, start: [0.6, -1, 1], goals: [[-0.6, -1, 1]], rigid_body: 2,
-     tello: {{ip: {IPS['blue']}, command_timeout_s: 0.3}}}}
-""")
-    return path
+    return rehearsal_scenario(folder / "hop.yaml", "lossy-hop", IPS, "start: [-0.6, 1, 1], goals: [[0.6, 1, 1]]",
+                              "start: [0.6, -1, 1], goals: [[-0.6, -1, 1]]", fly="lost_landing_s: 2.0, duration_s: 30")
 
 
 def test_at_20_percent_loss_nine_of_ten_flights_start_and_finish(tmp_path):

@@ -23,10 +23,9 @@ from typing import Sequence
 
 import numpy as np
 
-from .batched import COMPILED_ROWS, SINGLE, body_labels
+from .batched import SINGLE, body_labels
 from .common import FROM_LOW, FROM_RHS, INTO_LOW, INTO_RESULT
-from .hierarchical import TOLERANCE, low_rank, norm_estimate
-from .jit import compiled_kernels
+from .hierarchical import TOLERANCE, compiled_apply, low_rank, norm_estimate
 
 #: Most panels per block: bodies larger than this are bisected (their halves' coupling is of higher rank).
 BLOCK_PANELS = 384
@@ -168,11 +167,9 @@ class CompressedInverse:
 
     def apply(self, rhs: np.ndarray) -> np.ndarray:
         """rhs (k, n) float32 in block order -> sigma (k, n) float32 in block order."""
-        compiled = compiled_kernels() if len(rhs) <= COMPILED_ROWS else None
+        compiled = compiled_apply(rhs, self.size, self.kernel_arrays)
         if compiled is not None:
-            if np.ndim(rhs) != 2 or np.shape(rhs)[1] != self.size:      # the kernel reads unchecked
-                raise ValueError(f"rhs must have shape (k, {self.size}), got {np.shape(rhs)}")
-            return compiled.compressed_apply(np.ascontiguousarray(rhs, dtype=SINGLE), *self.kernel_arrays)
+            return compiled
         b = self.bounds
         low = np.empty((len(rhs), self.rank), dtype=SINGLE)
         for j, column, stacked in self._left:

@@ -31,20 +31,18 @@ of flow.compiled.compressed_apply (the numpy path runs the same program).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
-from .batched import COMPILED_ROWS, body_labels
+from .batched import COMPILED_ROWS, SINGLE, body_labels
 from .common import FROM_LOW, FROM_RESULT, FROM_RHS, INTO_LOW, INTO_RESULT
 from .jit import compiled_kernels, in_threads
 from .kernel import FAR_FIELD_FACTOR, QUADRATURE_FACTOR, Panels, panel_normal_influence
 from .solver import PanelGeometry
 
 log = logging.getLogger(__name__)
-
-SINGLE = np.float32
 
 #: Most panels in a leaf (its block of A is inverted densely).
 LEAF_PANELS = 384
@@ -109,7 +107,7 @@ class _Node:
     q1: np.ndarray | None = None
     q2: np.ndarray | None = None
     update: np.ndarray | None = None
-    extra: dict = field(default_factory=dict)
+    ranks: tuple[int, int] | None = None          # a node's: of A_12 and of A_21
 
     @property
     def middle(self) -> int:
@@ -274,7 +272,7 @@ def build_tree(panels: Panels, labels: np.ndarray, *, ground: bool, far_factor: 
         first, second = node.children
         span_1, span_2 = (first.start, first.stop), (second.start, second.stop)
         # a node's couplings have about 1 to 2 times its halves' ranks (measured): a guess that rarely resamples
-        guess = max([_RANK_GUESS] + [int(1.5 * max(c.extra["ranks"])) for c in node.children if c.children])
+        guess = max([_RANK_GUESS] + [int(1.5 * max(c.ranks)) for c in node.children if c.children])
         p1, q2t = _coupling(assembler.block(span_1, span_2), threshold, rng, guess)   # A_12 ~ P_1 Q_2^T
         p2, q1t = _coupling(assembler.block(span_2, span_1), threshold, rng, guess)   # A_21 ~ P_2 Q_1^T
         w1t, w2t = _solve(first, p1.T), _solve(second, p2.T)                          # (A_1^-1 P_1)^T, ...
@@ -288,10 +286,24 @@ def build_tree(panels: Panels, labels: np.ndarray, *, ground: bool, far_factor: 
         wt[ra:, cut:] = w2t
         node.q1, node.q2 = np.ascontiguousarray(q1t.T), np.ascontiguousarray(q2t.T)
         node.update = np.linalg.solve(s.T, wt)                                        # S^-T W^T
-        node.extra["ranks"] = (ra, rb)
+        node.ranks = (ra, rb)
         if progress:
             progress("couplings", done + 1, len(inner))
     return order, root
+
+
+def compiled_apply(rhs: np.ndarray, size: int, kernel_arrays: tuple) -> np.ndarray | None:
+    """A program's (kernel_arrays: program, data, rank) sigma for rhs (k, size) by flow.compiled.compressed_apply,
+    for up to COMPILED_ROWS rows where numba is here; else None (the caller's numpy products).
+
+    Raises ValueError for rhs of another shape (the kernel reads unchecked).
+    """
+    if np.ndim(rhs) != 2 or np.shape(rhs)[1] != size:
+        raise ValueError(f"rhs must have shape (k, {size}), got {np.shape(rhs)}")
+    compiled = compiled_kernels() if len(rhs) <= COMPILED_ROWS else None
+    if compiled is None:
+        return None
+    return compiled.compressed_apply(np.ascontiguousarray(rhs, dtype=SINGLE), *kernel_arrays)
 
 
 class HierarchicalInverse:
@@ -334,12 +346,8 @@ class HierarchicalInverse:
 
     def apply(self, rhs: np.ndarray) -> np.ndarray:
         """rhs (k, n) float32 in tree order -> sigma (k, n) float32 in tree order."""
-        if np.ndim(rhs) != 2 or np.shape(rhs)[1] != self.size:
-            raise ValueError(f"rhs must have shape (k, {self.size}), got {np.shape(rhs)}")
-        compiled = compiled_kernels() if len(rhs) <= COMPILED_ROWS else None
-        if compiled is not None:
-            return compiled.compressed_apply(np.ascontiguousarray(rhs, dtype=SINGLE), *self.kernel_arrays)
-        return self._products(np.asarray(rhs, dtype=SINGLE))
+        compiled = compiled_apply(rhs, self.size, self.kernel_arrays)
+        return compiled if compiled is not None else self._products(np.asarray(rhs, dtype=SINGLE))
 
     def _products(self, rhs: np.ndarray) -> np.ndarray:
         """The program in numpy for rhs (k, n) float32: a product into a slot no earlier one wrote (a leaf's
@@ -376,10 +384,10 @@ class HierarchicalSolver(PanelGeometry):
         self.bodies = body_labels(self.panels.vertices)
         self.order, self._root = build_tree(self.panels, self.bodies, ground=self.ground, far_factor=far_factor,
                                             tolerance=tolerance, leaf=leaf, progress=progress)
-        self.ranks = [node.extra["ranks"] for node in _post_order(self._root) if node.children is not None]
+        nodes = _post_order(self._root)
+        self.ranks = [node.ranks for node in nodes if node.children is not None]
         log.debug("hierarchical solve: %d panels, %d leaves, largest coupling rank %d", len(self),
-                  sum(1 for node in _post_order(self._root) if node.children is None),
-                  max((max(r) for r in self.ranks), default=0))
+                  len(nodes) - len(self.ranks), max((max(r) for r in self.ranks), default=0))
 
     def solve_rhs(self, rhs: np.ndarray) -> np.ndarray:
         """Densities for right-hand sides: rhs (n,) or (k, n) -> sigma (n,) or (k, n), m/s (float64)."""

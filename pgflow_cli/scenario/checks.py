@@ -43,11 +43,11 @@ class Scene:
     @property
     def guidance_panels(self) -> int:
         """The panels guidance solves (:func:`solved_panels` of the grown bodies)."""
-        return solved_panels(self.guidance_meshes, self.scenario.guidance.ground)
+        return sum(self.guidance_bodies)
 
     @property
     def guidance_bodies(self) -> tuple[int, ...]:
-        """The panels guidance solves of each grown body, one count per mesh (they add up to guidance_panels)."""
+        """The panels guidance solves of each grown body, one count per mesh (:func:`solved_panels` of each)."""
         return tuple(solved_panels((mesh,), self.scenario.guidance.ground) for mesh in self.guidance_meshes)
 
 
